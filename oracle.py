@@ -1,0 +1,253 @@
+"""The oracle future provider (paper Sec. III-A): Eq. 1 sampling, Eq. 2 rollout index, demo pairing.
+
+The oracle is not a prediction: it is a successful, replay-verified demonstration
+recorded from the same initial state as the episode being played, and the policy
+sees only its images. Three pieces, each readable against one paragraph:
+
+- `sample_window(tau_ref, T, cfg)`: Eq. 1, the at-most-N frames from tau_ref to
+  T-1 with their phases, padded to a fixed N with a validity mask (training
+  batches need one shape).
+- `rollout_tau_ref(p, T, cfg)`: Eq. 2, the policy-call index p -> tau_ref.
+- `load_reference(data_dir, task, episode, seed, cfg)`: the pairing through
+  `data/<task>/manifest.json`; every mismatch is refused with a one-line error,
+  and the returned `ReferenceTrajectory` holds ONLY image streams (cameras +
+  tac_left + tac_right) -- no actions, qpos, object pose, simulator state,
+  success labels or attributes ever leave this module.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from dataclasses import dataclass
+from types import MappingProxyType
+from typing import Mapping, Sequence
+
+import h5py
+import numpy as np
+
+TACTILE_STREAMS = ("tac_left", "tac_right")
+
+
+def record_hint(task: str, episodes: str = "E") -> str:
+    """The fix every refusal ends with: re-run the recorder for what is missing."""
+    return f"record it with `python sim_tasks.py --task {task} --episodes {episodes} --out DATA`"
+
+
+@dataclass(frozen=True)
+class OracleConfig:
+    n_future: int = 100   # N: at most this many future frames per stream (Sec. III-A)
+    frame_every: int = 2  # policy calls per stored demo frame: the 2 of Eq. 2
+
+    def __post_init__(self) -> None:
+        # N >= 2 so that the last sample can be T-1 (phase 1) whenever two frames remain.
+        if self.n_future < 2:
+            raise ValueError(f"OracleConfig.n_future={self.n_future}: need at least 2 (the paper uses 100)")
+        if self.frame_every < 1:
+            raise ValueError(f"OracleConfig.frame_every={self.frame_every}: need at least 1 (the demos store 2)")
+
+
+# ---------------------------------------------------------------------------
+# Eq. 1 and Eq. 2: pure index arithmetic
+# ---------------------------------------------------------------------------
+
+def sample_indices(tau_ref: int, T: int, n_future: int) -> np.ndarray:
+    """At most n_future frame indices from tau_ref (inclusive) to T-1, spread uniformly.
+
+    "Uniformly sample" is read as evenly spaced, not random: both ends are always
+    included (so phases 0 and 1 are always seen), the same (tau_ref, T) always
+    gives the same frames at training and at rollout, and when fewer than N
+    frames remain every one of them is used. Returns (K,) int64, K <= n_future,
+    sorted and unique.
+    """
+    if T < 1:
+        raise ValueError(f"oracle: trajectory length T={T}; a demo needs at least one frame")
+    if not 0 <= tau_ref <= T - 1:
+        raise ValueError(f"oracle: tau_ref={tau_ref} outside the demo's frames 0..{T - 1}")
+    count = min(n_future, T - tau_ref)
+    # Half-up rounding (floor(x + 0.5)) rather than numpy's half-to-even: with a
+    # spacing >= 1 it keeps the indices strictly increasing.
+    spread = np.floor(np.linspace(tau_ref, T - 1, count) + 0.5).astype(np.int64)
+    return np.unique(spread)
+
+
+def phase(indices: np.ndarray, tau_ref: int, T: int) -> np.ndarray:
+    """Eq. 1: phi_i = (tau_i - tau_ref) / max(1, T - 1 - tau_ref), in [0, 1]. Returns (K,) float32."""
+    return ((indices - tau_ref) / max(1, T - 1 - tau_ref)).astype(np.float32)
+
+
+def sample_window(tau_ref: int, T: int, cfg: OracleConfig = OracleConfig()
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Eq. 1 in the fixed-size form a batch needs: (indices (N,) int64, phase (N,) float32, mask (N,) bool).
+
+    Padding repeats the last valid sample (index and phase), so gathering frames
+    by `indices` always reads real images; mask False marks the padding, which
+    the slot attention gives exactly zero weight.
+    """
+    idx = sample_indices(tau_ref, T, cfg.n_future)           # (K,)
+    phi = phase(idx, tau_ref, T)                             # (K,)
+    pad = cfg.n_future - len(idx)
+    mask = np.arange(cfg.n_future) < len(idx)                # (N,)
+    return np.pad(idx, (0, pad), mode="edge"), np.pad(phi, (0, pad), mode="edge"), mask
+
+
+def rollout_tau_ref(p: int, T: int, cfg: OracleConfig = OracleConfig()) -> int:
+    """Eq. 2: tau_ref = min(floor(p / 2), T - 1); demos store one frame every 2 policy calls."""
+    if p < 0:
+        raise ValueError(f"oracle: policy-call index p={p} must be >= 0")
+    if T < 1:
+        raise ValueError(f"oracle: trajectory length T={T}; a demo needs at least one frame")
+    return min(p // cfg.frame_every, T - 1)
+
+
+# ---------------------------------------------------------------------------
+# The reference trajectory: images only
+# ---------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class ReferenceTrajectory:
+    """The paired demo's image streams and nothing else.
+
+    `frames[name]` is (T, H, W, 3) uint8, read-only, for every camera stream and
+    tac_left / tac_right. evaluate.py may encode all frames once and gather the
+    embeddings by `indices_at(p)`; `window(p)` gathers the images themselves.
+    """
+    frames: Mapping[str, np.ndarray]
+    cfg: OracleConfig = OracleConfig()
+
+    @property
+    def streams(self) -> tuple[str, ...]:
+        return tuple(self.frames)
+
+    @property
+    def n_frames(self) -> int:
+        """T, the demo's stored frame count (Eq. 1 and 2 need it)."""
+        return len(next(iter(self.frames.values())))
+
+    def indices_at(self, p: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Eq. 2 then Eq. 1 for policy call p: (indices (N,) int64, phase (N,) float32, mask (N,) bool)."""
+        T = self.n_frames
+        return sample_window(rollout_tau_ref(p, T, self.cfg), T, self.cfg)
+
+    def window(self, p: int) -> dict[str, np.ndarray]:
+        """The oracle input at policy call p: {stream: (N,H,W,3) uint8, 'phase': (N,), 'mask': (N,)}."""
+        idx, phi, mask = self.indices_at(p)
+        out = {name: frames[idx] for name, frames in self.frames.items()}
+        out["phase"], out["mask"] = phi, mask
+        return out
+
+
+# ---------------------------------------------------------------------------
+# Pairing an evaluation episode with its verified demo
+# ---------------------------------------------------------------------------
+
+def manifest_path(data_dir: str, task: str) -> str:
+    return os.path.join(data_dir, task, "manifest.json")
+
+
+def load_manifest(data_dir: str, task: str) -> dict:
+    """Read and sanity-check data/<task>/manifest.json (format in CONTRACT.md)."""
+    path = manifest_path(data_dir, task)
+    if not os.path.isfile(path):
+        raise FileNotFoundError(f"{path}: no manifest for task {task!r}; " + record_hint(task))
+    try:
+        with open(path) as f:
+            manifest = json.load(f)
+    except ValueError as err:  # JSONDecodeError and UnicodeDecodeError
+        raise ValueError(f"{path}: not valid JSON ({err}); delete it and " + record_hint(task)) from None
+    if not isinstance(manifest, dict) or not isinstance(manifest.get("episodes"), dict):
+        raise ValueError(f"{path}: no 'episodes' table; delete it and " + record_hint(task))
+    if manifest.get("task") != task:
+        raise ValueError(f"{path}: manifest is for task {manifest.get('task')!r}, not {task!r}; "
+                         "point --data at the right folder")
+    return manifest
+
+
+def file_sha256(path: str) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def demo_entry(manifest: dict, path: str, task: str, episode: int, seed: int) -> dict:
+    """The manifest row of `episode`, refused unless it is a verified success recorded from `seed`."""
+    entry = manifest["episodes"].get(str(episode))
+    redo = record_hint(task, str(episode))
+    if entry is None:
+        raise ValueError(f"{path}: no demo for episode {episode}; " + redo)
+    if entry.get("seed") != seed:
+        raise ValueError(f"{path}: episode {episode} was recorded from reset seed {entry.get('seed')}, "
+                         f"not {seed}; evaluate with the manifest's mapping or re-record the demo")
+    if entry.get("success") is not True or entry.get("verified") is not True:
+        raise ValueError(f"{path}: the demo of episode {episode} is not a replay-verified success "
+                         f"(success={entry.get('success')}, verified={entry.get('verified')}); " + redo)
+    return entry
+
+
+def read_streams(path: str, task: str, episode: int, seed: int, cameras: Sequence[str] | None,
+                 cfg: OracleConfig) -> dict[str, np.ndarray]:
+    """Read the image streams of one demo file after checking it is the demo the manifest names.
+
+    The file's attributes are checked here (task, episode, seed, success,
+    frame_every for Eq. 2) and then dropped: only image arrays are returned.
+    """
+    try:
+        with h5py.File(path, "r") as f:
+            expected = {"task": task, "episode": episode, "seed": seed, "success": True,
+                        "frame_every": cfg.frame_every}
+            for key, want in expected.items():
+                got = f.attrs.get(key)
+                got = got.item() if isinstance(got, np.generic) else got
+                if got is None or got != want:
+                    raise ValueError(f"{path}: attribute {key}={got!r}, but its manifest row needs {want!r}; "
+                                     "re-record the demo")
+            if cameras is None:
+                cameras = json.loads(f.attrs.get("cameras", "[]"))
+            if not cameras:
+                raise ValueError(f"{path}: no camera list (attribute 'cameras'); pass cameras= or re-record it")
+            group = f.get("observations/images")
+            streams = {}
+            for name in (*cameras, *TACTILE_STREAMS):
+                if group is None or name not in group:
+                    raise ValueError(f"{path}: missing observations/images/{name}; re-record the demo")
+                frames = group[name][()]
+                if frames.dtype != np.uint8 or frames.ndim != 4 or frames.shape[-1] != 3 or len(frames) == 0:
+                    raise ValueError(f"{path}: observations/images/{name} is {frames.dtype} {frames.shape}, "
+                                     "expected (T,H,W,3) uint8; re-record the demo")
+                frames.flags.writeable = False
+                streams[name] = frames
+    except OSError as err:
+        raise ValueError(f"{path}: unreadable or truncated HDF5 ({str(err).splitlines()[0]}); "
+                         "delete it and re-record the demo") from None
+    lengths = {name: len(x) for name, x in streams.items()}
+    if len(set(lengths.values())) != 1:
+        raise ValueError(f"{path}: image streams have different frame counts {lengths}; re-record the demo")
+    return streams
+
+
+def load_reference(data_dir: str, task: str, episode: int, seed: int, cfg: OracleConfig = OracleConfig(),
+                   cameras: Sequence[str] | None = None) -> ReferenceTrajectory:
+    """The oracle for evaluation episode `episode` reset from `seed`: its own verified demo.
+
+    The demo must be listed in the manifest with the same seed, be a verified
+    success, hash to the manifest's sha256 and hold every image stream
+    (`cameras`, default the file's camera list, plus tac_left/tac_right) with
+    the manifest's frame count. Anything else is refused with a one-line error.
+    """
+    manifest = load_manifest(data_dir, task)
+    mpath = manifest_path(data_dir, task)
+    entry = demo_entry(manifest, mpath, task, episode, seed)
+    path = os.path.join(data_dir, task, entry.get("file", f"episode_{episode}.hdf5"))
+    if not os.path.isfile(path):
+        raise FileNotFoundError(f"{path}: demo of episode {episode} listed in {mpath} is missing; "
+                                + record_hint(task, str(episode)))
+    if file_sha256(path) != entry.get("sha256"):
+        raise ValueError(f"{path}: sha256 differs from {mpath} (file changed or truncated); "
+                         "delete it and re-record the demo")
+    streams = read_streams(path, task, episode, seed, cameras, cfg)
+    T = len(next(iter(streams.values())))
+    if entry.get("frames") != T:
+        raise ValueError(f"{path}: {T} frames but {mpath} says {entry.get('frames')}; re-record the demo")
+    return ReferenceTrajectory(frames=MappingProxyType(streams), cfg=cfg)

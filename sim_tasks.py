@@ -1,23 +1,43 @@
 """The seven contact-rich tasks in pybullet (the paper ran Isaac Sim; see README).
 
-This file grows into: scene builders, scripted experts, success predicates,
-cameras, the HDF5 demo recorder and the episode manifest. It starts with the
-robot, because every other piece stands on it.
+One file holds the robot, the task framework (SimConfig, Env, the Task registry),
+reusable expert primitives, the task scenes with their success predicates and
+scripted experts, and the HDF5 demo recorder with replay verification.
+
+Rates (CONTRACT.md): physics 240 Hz, policy 10 Hz (24 physics steps per policy
+call), one stored demo frame every 2 policy calls, so frame t is the
+observation of policy call 2t and Eq. 2 (tau_ref = floor(p / 2)) aligns exactly.
+An action is 7 arm joint position targets (rad) + the gripper opening width (m).
 """
 from __future__ import annotations
 
+import argparse
+import dataclasses
 import hashlib
+import json
+import math
 import os
 import re
+import sys
 import tempfile
+import time
+from dataclasses import dataclass, field
+from typing import Any, Callable, Iterator
 
+import numpy as np
 import pybullet as p
 import pybullet_data
 
 PANDA_ARM_JOINTS = tuple(range(7))   # revolute joints 0-6
 PANDA_FINGER_JOINTS = (9, 10)        # prismatic, 0-0.04 m each, 20 N
 PANDA_GRASP_LINK = 11                # panda_grasptarget: hand + 0.105 m, the IK end effector
+PANDA_HAND_LINK = 8
 PANDA_FINGER_FRICTION = 1.5          # with friction anchors: ~2 mm slip holding a 0.2 kg cylinder
+PANDA_ARM_FORCES = (87.0, 87.0, 87.0, 87.0, 12.0, 12.0, 12.0)
+PANDA_FINGER_FORCE = 20.0
+PANDA_MAX_WIDTH = 0.08               # gripper opening width = sum of both finger joints
+PANDA_HOME = (0.0, -0.5, 0.0, -2.3, 0.0, 1.8, math.pi / 4)   # hand down, grasp target ~(0.36, 0, 0.40)
+TOP_DOWN = (math.pi, 0.0, 0.0)       # Euler of a hand pointing down, fingers closing along world y
 
 
 def lowpoly_panda_urdf() -> str:
@@ -33,8 +53,13 @@ def lowpoly_panda_urdf() -> str:
         text = f.read()
     text = text.replace("meshes/visual/", "meshes/collision/")
     text = re.sub(r"package://meshes/", os.path.join(src_dir, "meshes") + "/", text)
+    return cached_text_file(text, "ovtf_panda_lowpoly", ".urdf")
+
+
+def cached_text_file(text: str, stem: str, suffix: str) -> str:
+    """Write generated text (URDFs built at run time) once per content hash, atomically."""
     digest = hashlib.sha1(text.encode()).hexdigest()[:12]
-    out = os.path.join(tempfile.gettempdir(), f"ovtf_panda_lowpoly_{digest}.urdf")
+    out = os.path.join(tempfile.gettempdir(), f"{stem}_{digest}{suffix}")
     if not os.path.exists(out):
         tmp = out + f".{os.getpid()}.tmp"
         with open(tmp, "w") as f:
@@ -60,3 +85,559 @@ def load_panda(client: int, base_pos=(0.0, 0.0, 0.0), lowpoly: bool = True) -> i
         p.changeDynamics(robot, link, lateralFriction=PANDA_FINGER_FRICTION, frictionAnchor=True,
                          physicsClientId=client)
     return robot
+
+
+# ----------------------------------------------------------------------------- config
+
+@dataclass(frozen=True)
+class SimConfig:
+    """Everything that fixes what a demo or a rollout looks like.
+
+    Demos, training and evaluation must read one SimConfig (it is stored in
+    every HDF5 file and manifest); image sizes are deviations from the paper's
+    setup (UniVTAC renders larger frames) chosen for CPU speed.
+    """
+    physics_hz: int = 240                 # pybullet's default step
+    control_hz: int = 10                  # policy calls per second (24 physics steps each)
+    frame_every: int = 2                  # one stored demo frame every 2 policy calls (Eq. 2)
+    image_size: tuple[int, int] = (64, 64)     # (H, W) of cam_high / cam_wrist
+    tactile: Any = None                   # tactile.TactileConfig, its (H, W) size, or None = TactileConfig()
+    lowpoly: bool = True                  # collision meshes as visuals: ~8x faster rendering, same kinematics
+    arm_position_gain: float = 0.3        # pybullet POSITION_CONTROL gain of the arm joints
+    settle_calls: int = 2                 # policy calls of physics (holding the home pose) inside reset
+
+    @property
+    def steps_per_call(self) -> int:
+        if self.physics_hz % self.control_hz:
+            raise ValueError(f"SimConfig: physics_hz={self.physics_hz} is not a multiple of control_hz={self.control_hz}")
+        return self.physics_hz // self.control_hz
+
+    def tactile_config(self):
+        import tactile
+        if self.tactile is None:
+            return tactile.TactileConfig()
+        if isinstance(self.tactile, tactile.TactileConfig):
+            return self.tactile
+        return tactile.TactileConfig(size=tuple(self.tactile))
+
+    def to_dict(self) -> dict:
+        d = dataclasses.asdict(self)
+        d["image_size"] = list(self.image_size)
+        if self.tactile is not None and not isinstance(self.tactile, (tuple, list)):
+            d["tactile"] = dataclasses.asdict(self.tactile)
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "SimConfig":
+        d = dict(d)
+        d["image_size"] = tuple(d["image_size"])
+        t = d.get("tactile")
+        if isinstance(t, dict):
+            import tactile
+            d["tactile"] = tactile.TactileConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in t.items()})
+        elif isinstance(t, list):
+            d["tactile"] = tuple(t)
+        return cls(**d)
+
+
+# ----------------------------------------------------------------------------- task registry
+
+TASKS: dict[str, "Task"] = {}
+
+
+def register(cls):
+    """Class decorator: instantiate a Task subclass and file it under its name."""
+    TASKS[cls.name] = cls()
+    return cls
+
+
+class Task:
+    """One task: scene, seeded randomisation, predicate, horizon, cameras, expert.
+
+    Subclasses set the class attributes and implement build / success / expert.
+    build() may only draw random numbers from the rng it is given (seeded by
+    the episode), so the same seed always rebuilds the same scene; it returns
+    a dict of whatever the predicate and the expert need (body ids, targets).
+    """
+    name: str = ""
+    cameras: tuple[str, ...] = ("cam_high",)
+    horizon: int = 300                    # policy calls
+    predicate_version: str = "1"
+    predicate_text: str = ""              # one line for --list and the README table
+
+    def build(self, env: "Env", rng: np.random.Generator) -> dict:
+        raise NotImplementedError
+
+    def success(self, env: "Env") -> bool:
+        raise NotImplementedError
+
+    def expert(self, env: "Env") -> Iterator[np.ndarray]:
+        """Yield one (8,) action per policy call; may read simulator state."""
+        raise NotImplementedError
+
+    def on_physics_step(self, env: "Env") -> None:
+        """Task mechanics applied before every physics step (e.g. a lock); default none."""
+
+
+def get_task(name: str) -> Task:
+    if name not in TASKS:
+        raise ValueError(f"unknown task {name!r}; valid tasks: {', '.join(TASKS)}")
+    return TASKS[name]
+
+
+def make_env(task: str, sim: SimConfig | None = None) -> "Env":
+    return Env(get_task(task), sim or SimConfig())
+
+
+# ----------------------------------------------------------------------------- environment
+
+TABLE_TOP_Z = 0.0        # the table's top surface; the robot base stands on it
+HEAD_CAMERA = dict(eye=(0.95, 0.50, 0.75), target=(0.48, 0.0, 0.05), fov=45.0)
+WRIST_CAMERA = dict(offset=(0.06, 0.0, 0.0), look=0.20, fov=70.0)   # in the hand frame, looking along hand z
+
+
+class Env:
+    """A pybullet episode: reset(seed) -> obs, step(action, render) -> obs, success().
+
+    The same code path serves demo recording and policy rollouts, so a policy
+    sees at evaluation exactly what it was trained on. Reset rebuilds the
+    world (resetSimulation), which makes the same seed and actions bitwise
+    reproducible (SPEC section 4; saveState/restoreState is not).
+    A second physics-free client holds a copy of the robot for IK, so the
+    expert's kinematics never touch the simulated state.
+    """
+
+    def __init__(self, task: Task, sim: SimConfig):
+        self.task, self.sim = task, sim
+        self.cameras: tuple[str, ...] = tuple(task.cameras)
+        self.horizon: int = task.horizon
+        self.client = p.connect(p.DIRECT)
+        self.ik_client = p.connect(p.DIRECT)
+        self.ik_robot = load_panda(self.ik_client, lowpoly=True)
+        self.tactile_sensors: tuple = ()
+        self.robot = -1
+        self.scene: dict = {}
+        self.calls = 0
+        self.last_action = np.zeros(8, np.float32)
+        self.seed: int | None = None
+
+    # -- lifecycle
+    def reset(self, seed: int, render: bool = True) -> dict:
+        c = self.client
+        p.resetSimulation(physicsClientId=c)
+        p.setPhysicsEngineParameter(fixedTimeStep=1.0 / self.sim.physics_hz, physicsClientId=c)
+        p.setGravity(0, 0, -9.81, physicsClientId=c)
+        self.table = add_box(self, (0.5, 0.0, TABLE_TOP_Z - 0.02), (0.7, 0.6, 0.02), (0.82, 0.72, 0.58, 1), mass=0)
+        self.robot = load_panda(c, lowpoly=self.sim.lowpoly)
+        for j, q in zip(PANDA_ARM_JOINTS, PANDA_HOME):
+            p.resetJointState(self.robot, j, q, physicsClientId=c)
+        for j in PANDA_FINGER_JOINTS:
+            p.resetJointState(self.robot, j, PANDA_MAX_WIDTH / 2, physicsClientId=c)
+        self.seed = int(seed)
+        self.scene = self.task.build(self, np.random.default_rng(self.seed))
+        self.tactile_sensors = ()
+        self.calls = 0
+        self.last_action = np.array(list(PANDA_HOME) + [PANDA_MAX_WIDTH], np.float32)
+        for _ in range(self.sim.settle_calls):
+            self._apply(self.last_action)
+        return self.observe(render)
+
+    def close(self) -> None:
+        for c in (self.client, self.ik_client):
+            if p.isConnected(c):
+                p.disconnect(c)
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+    # -- acting
+    def step(self, action, render: bool = True) -> dict:
+        """One policy call: hold the 8-D target for steps_per_call physics steps."""
+        a = np.asarray(action, dtype=np.float32).reshape(-1)
+        if a.shape != (8,) or not np.all(np.isfinite(a)):
+            raise ValueError(f"action must be 8 finite numbers (7 joint targets + gripper width), got {np.asarray(action).shape}")
+        self.last_action = a
+        self._apply(a)
+        self.calls += 1
+        return self.observe(render)
+
+    def _apply(self, a: np.ndarray) -> None:
+        c, r = self.client, self.robot
+        p.setJointMotorControlArray(r, PANDA_ARM_JOINTS, p.POSITION_CONTROL, targetPositions=a[:7].tolist(),
+                                    forces=PANDA_ARM_FORCES, positionGains=[self.sim.arm_position_gain] * 7,
+                                    physicsClientId=c)
+        half = float(np.clip(a[7], 0.0, PANDA_MAX_WIDTH)) / 2
+        p.setJointMotorControlArray(r, PANDA_FINGER_JOINTS, p.POSITION_CONTROL, targetPositions=[half, half],
+                                    forces=[PANDA_FINGER_FORCE] * 2, physicsClientId=c)
+        for _ in range(self.sim.steps_per_call):
+            self.task.on_physics_step(self)
+            p.stepSimulation(physicsClientId=c)
+
+    @property
+    def done(self) -> bool:
+        """Early stop: success, or the horizon is used up."""
+        return self.calls >= self.horizon or self.success()
+
+    def success(self) -> bool:
+        return bool(self.task.success(self))
+
+    # -- observing
+    def qpos(self) -> np.ndarray:
+        states = p.getJointStates(self.robot, PANDA_ARM_JOINTS + PANDA_FINGER_JOINTS, physicsClientId=self.client)
+        q = [s[0] for s in states]
+        return np.array(q[:7] + [q[7] + q[8]], np.float32)   # (8,): 7 joints + opening width
+
+    def observe(self, render: bool = True) -> dict:
+        obs = {"qpos": self.qpos(), "images": {}}
+        if render:
+            for name in self.cameras:
+                obs["images"][name] = self.render_camera(name)
+            left, right = self._tactile()
+            obs["images"]["tac_left"] = left.render()
+            obs["images"]["tac_right"] = right.render()
+        return obs
+
+    def _tactile(self):
+        if not self.tactile_sensors:
+            import tactile
+            self.tactile_sensors = tactile.attach_panda(self.client, self.robot, self.sim.tactile_config())
+            for s in self.tactile_sensors:
+                s.reset()
+        return self.tactile_sensors
+
+    def render_camera(self, name: str) -> np.ndarray:
+        """(H, W, 3) uint8 from TinyRenderer; cam_high is fixed, cam_wrist rides on the hand."""
+        h, w = self.sim.image_size
+        if name == "cam_high":
+            view = p.computeViewMatrix(HEAD_CAMERA["eye"], HEAD_CAMERA["target"], (0, 0, 1))
+            fov = HEAD_CAMERA["fov"]
+        elif name == "cam_wrist":
+            pos, orn = self.link_pose(PANDA_HAND_LINK)
+            rot = np.array(p.getMatrixFromQuaternion(orn)).reshape(3, 3)
+            eye = np.array(pos) + rot @ np.array(WRIST_CAMERA["offset"])
+            view = p.computeViewMatrix(eye, eye + rot[:, 2] * WRIST_CAMERA["look"], rot[:, 0])
+            fov = WRIST_CAMERA["fov"]
+        else:
+            raise ValueError(f"unknown camera {name!r}; valid: cam_high, cam_wrist")
+        proj = p.computeProjectionMatrixFOV(fov, w / h, 0.02, 3.0)
+        img = p.getCameraImage(w, h, view, proj, renderer=p.ER_TINY_RENDERER, flags=p.ER_NO_SEGMENTATION_MASK,
+                               physicsClientId=self.client)[2]
+        return np.asarray(img, np.uint8).reshape(h, w, 4)[:, :, :3].copy()
+
+    # -- state the predicates and experts read
+    def link_pose(self, link: int = PANDA_GRASP_LINK):
+        s = p.getLinkState(self.robot, link, computeForwardKinematics=True, physicsClientId=self.client)
+        return np.array(s[4]), np.array(s[5])
+
+    def body_pose(self, body: int):
+        pos, orn = p.getBasePositionAndOrientation(body, physicsClientId=self.client)
+        return np.array(pos), np.array(orn)
+
+    def body_speed(self, body: int) -> float:
+        return float(np.linalg.norm(p.getBaseVelocity(body, physicsClientId=self.client)[0]))
+
+    def finger_contacts(self, body: int, link: int | None = None) -> set[int]:
+        """Finger links (9 left, 10 right) touching `body` (optionally its link)."""
+        kw = {} if link is None else {"linkIndexB": link}
+        pts = p.getContactPoints(self.robot, body, physicsClientId=self.client, **kw)
+        return {pt[3] for pt in pts if pt[3] in PANDA_FINGER_JOINTS}
+
+    def touching(self, a: int, b: int) -> bool:
+        return len(p.getContactPoints(a, b, physicsClientId=self.client)) > 0
+
+    def state_vector(self) -> np.ndarray:
+        """Every body's base pose and velocity plus all joint states: equal vectors mean equal worlds."""
+        c, out = self.client, []
+        for i in range(p.getNumBodies(physicsClientId=c)):
+            b = p.getBodyUniqueId(i, physicsClientId=c)
+            pos, orn = p.getBasePositionAndOrientation(b, physicsClientId=c)
+            lin, ang = p.getBaseVelocity(b, physicsClientId=c)
+            out += [*pos, *orn, *lin, *ang]
+            for j in range(p.getNumJoints(b, physicsClientId=c)):
+                out += list(p.getJointState(b, j, physicsClientId=c)[:2])
+        return np.array(out, np.float64)
+
+    # -- kinematics on the shadow robot
+    def ik(self, pos, orn, seed_q=None) -> np.ndarray:
+        """Joint targets (7,) that put the grasp target at pos/orn (quaternion).
+
+        One null-space solve (lists of length 9: pybullet silently ignores
+        length-7 lists) pulls toward the home posture, then two plain solves
+        from that solution bring the residual from millimetres to <0.01 mm
+        (SPEC section 4). Runs on the IK client, never on the simulated robot.
+        """
+        c, r = self.ik_client, self.ik_robot
+        q = list(self.last_action[:7] if seed_q is None else seed_q)
+        self._set_ik_joints(q)
+        q = p.calculateInverseKinematics(r, PANDA_GRASP_LINK, pos, orn, lowerLimits=IK_LOWER, upperLimits=IK_UPPER,
+                                         jointRanges=IK_RANGES, restPoses=IK_REST, maxNumIterations=100,
+                                         physicsClientId=c)[:7]
+        for _ in range(2):
+            self._set_ik_joints(q)
+            q = p.calculateInverseKinematics(r, PANDA_GRASP_LINK, pos, orn, maxNumIterations=100,
+                                             physicsClientId=c)[:7]
+        return np.clip(np.array(q), IK_LOWER[:7], IK_UPPER[:7])
+
+    def fk(self, q) -> tuple[np.ndarray, np.ndarray]:
+        """Grasp-target pose of joint vector q (7,), computed on the IK client."""
+        self._set_ik_joints(q)
+        s = p.getLinkState(self.ik_robot, PANDA_GRASP_LINK, computeForwardKinematics=True, physicsClientId=self.ik_client)
+        return np.array(s[4]), np.array(s[5])
+
+    def _set_ik_joints(self, q) -> None:
+        for j, v in zip(PANDA_ARM_JOINTS, q):
+            p.resetJointState(self.ik_robot, j, float(v), physicsClientId=self.ik_client)
+
+
+IK_LOWER = [-2.9671, -1.8326, -2.9671, -3.1416, -2.9671, -0.0873, -2.9671, 0.0, 0.0]
+IK_UPPER = [2.9671, 1.8326, 2.9671, 0.0, 2.9671, 3.8223, 2.9671, 0.04, 0.04]
+IK_RANGES = [u - l for u, l in zip(IK_UPPER, IK_LOWER)]
+IK_REST = list(PANDA_HOME) + [0.02, 0.02]
+
+
+# ----------------------------------------------------------------------------- scene building blocks
+
+def add_box(env: Env, pos, half, rgba, mass: float = 0.0, orn=(0, 0, 0, 1), friction: float = 0.8) -> int:
+    c = env.client
+    col = p.createCollisionShape(p.GEOM_BOX, halfExtents=half, physicsClientId=c)
+    vis = p.createVisualShape(p.GEOM_BOX, halfExtents=half, rgbaColor=rgba, physicsClientId=c)
+    body = p.createMultiBody(mass, col, vis, pos, orn, physicsClientId=c)
+    p.changeDynamics(body, -1, lateralFriction=friction, physicsClientId=c)
+    return body
+
+
+def add_cylinder(env: Env, pos, radius: float, height: float, rgba, mass: float, orn=(0, 0, 0, 1),
+                 friction: float = 0.8, spinning_friction: float = 0.0) -> int:
+    c = env.client
+    col = p.createCollisionShape(p.GEOM_CYLINDER, radius=radius, height=height, physicsClientId=c)
+    vis = p.createVisualShape(p.GEOM_CYLINDER, radius=radius, length=height, rgbaColor=rgba, physicsClientId=c)
+    body = p.createMultiBody(mass, col, vis, pos, orn, physicsClientId=c)
+    p.changeDynamics(body, -1, lateralFriction=friction, spinningFriction=spinning_friction, physicsClientId=c)
+    return body
+
+
+def add_marker(env: Env, pos, radius: float, rgba) -> int:
+    """A visual-only flat disc (no collision) marking a target on the table."""
+    vis = p.createVisualShape(p.GEOM_CYLINDER, radius=radius, length=0.001, rgbaColor=rgba, physicsClientId=env.client)
+    return p.createMultiBody(0, -1, vis, pos, physicsClientId=env.client)
+
+
+def axis_z(env: Env, body: int) -> np.ndarray:
+    """World direction of a body's local z axis (a cylinder's axis)."""
+    orn = env.body_pose(body)[1]
+    return np.array(p.getMatrixFromQuaternion(orn)).reshape(3, 3)[:, 2]
+
+
+def tilt_deg(env: Env, body: int) -> float:
+    """Angle between a body's local z axis and world up, degrees."""
+    return math.degrees(math.acos(float(np.clip(axis_z(env, body)[2], -1.0, 1.0))))
+
+
+def quat(euler) -> np.ndarray:
+    return np.array(p.getQuaternionFromEuler(euler))
+
+
+def top_down(yaw: float = 0.0) -> np.ndarray:
+    """Hand pointing down, fingers closing along the world direction (sin yaw, -cos yaw, 0)."""
+    return quat((math.pi, 0.0, yaw))
+
+
+# ----------------------------------------------------------------------------- expert primitives
+# Each primitive is a generator: it yields one (8,) action per policy call and
+# reads the simulator between calls (contact-aware experts). Compose them with
+# `yield from`. Targets follow the last commanded pose (env.last_action), not
+# the measured one, so commanded paths are smooth and deterministic.
+
+def action(q, width) -> np.ndarray:
+    return np.array(list(q) + [width], np.float32)
+
+
+def slerp(q0, q1, s: float) -> np.ndarray:
+    q0, q1 = np.asarray(q0, float), np.asarray(q1, float)
+    d = float(np.dot(q0, q1))
+    if d < 0:
+        q1, d = -q1, -d
+    if d > 0.9995:
+        q = q0 + s * (q1 - q0)
+        return q / np.linalg.norm(q)
+    th = math.acos(d)
+    return (math.sin((1 - s) * th) * q0 + math.sin(s * th) * q1) / math.sin(th)
+
+
+def move_to(env: Env, pos, orn=None, speed: float = 0.15, width: float | None = None,
+            until: Callable[[Env], bool] | None = None, rot_speed: float = 1.5) -> Iterator[np.ndarray]:
+    """Straight Cartesian line (and slerped orientation) from the last commanded pose to pos/orn.
+
+    The line is cut into per-call waypoints of at most speed/control_hz metres
+    (and rot_speed/control_hz radians); each waypoint is solved by IK seeded with
+    the previous target. Stops early when until(env) turns true (contact).
+    """
+    p0, o0 = env.fk(env.last_action[:7])
+    orn = o0 if orn is None else np.asarray(orn, float)
+    width = float(env.last_action[7]) if width is None else width
+    dist = float(np.linalg.norm(np.asarray(pos) - p0))
+    ang = 2 * math.acos(min(1.0, abs(float(np.dot(o0, orn)))))
+    hz = env.sim.control_hz
+    n = max(1, math.ceil(max(dist / (speed / hz), ang / (rot_speed / hz))))
+    for i in range(1, n + 1):
+        s = i / n
+        q = env.ik(p0 + s * (np.asarray(pos) - p0), slerp(o0, orn, s))
+        yield action(q, width)
+        if until is not None and until(env):
+            return
+
+
+def hold(env: Env, calls: int, width: float | None = None) -> Iterator[np.ndarray]:
+    """Keep the arm target for `calls` policy calls (optionally with a new gripper width)."""
+    a = env.last_action.copy()
+    if width is not None:
+        a[7] = width
+    for _ in range(calls):
+        yield a.copy()
+
+
+def grasp(env: Env, body: int, close_speed: float = 0.08, squeeze: float = 0.012, settle_calls: int = 3,
+          link: int | None = None) -> Iterator[np.ndarray]:
+    """Close until both fingers touch `body`, then command `squeeze` m narrower (force-limited, 20 N).
+
+    The commanded width falls by close_speed/control_hz per call; once both
+    finger links report contact the target is set below the measured width, so
+    the fingers press with their force limit instead of a fixed position.
+    """
+    width = float(env.last_action[7])
+    while width > 0.0 and len(env.finger_contacts(body, link)) < 2:
+        width = max(0.0, width - close_speed / env.sim.control_hz)
+        yield action(env.last_action[:7], width)
+    yield from hold(env, settle_calls, width=max(0.0, float(env.qpos()[7]) - squeeze))
+
+
+def release(env: Env, width: float = PANDA_MAX_WIDTH, calls: int = 4) -> Iterator[np.ndarray]:
+    yield from hold(env, calls, width=width)
+
+
+def lift(env: Env, dz: float, speed: float = 0.10) -> Iterator[np.ndarray]:
+    """Move the grasp target straight up by dz, orientation unchanged."""
+    pos, _ = env.fk(env.last_action[:7])
+    yield from move_to(env, pos + np.array([0.0, 0.0, dz]), speed=speed)
+
+
+# ----------------------------------------------------------------------------- tasks
+
+BOTTLE_RGBA = (0.15, 0.35, 0.85, 1)
+
+
+def contact_with(env: Env, body: int, other: int) -> Callable[[Env], bool]:
+    return lambda e: e.touching(body, other)
+
+
+@register
+class LiftBottle(Task):
+    """Carry a standing bottle to a marked spot and stand it upright against a wall.
+
+    UniVTAC's Lift Bottle sets a bottle upright against a wall. Here the wall
+    (x of its face drawn from [0.57, 0.63]) and the target's lateral position
+    (y in [-0.10, 0.10]) are random, and so is the bottle's start
+    (x in [0.38, 0.46], y in [-0.12, 0.12]; radius 0.028, height 0.13, 0.2 kg).
+
+    Success (predicate version 1), all at once:
+      - the bottle's centre is within 5 mm (xy) of the target, i.e. touching the wall,
+      - its axis is within 8.1 degrees of vertical (axis . z > 0.99),
+      - its base is within 5 mm of the table,
+      - no finger touches it and it moves slower than 2 cm/s (it stands by itself).
+    """
+    name = "lift_bottle"
+    horizon = 250
+    predicate_text = "bottle centre within 5 mm (xy) of the wall target, axis.z > 0.99, on the table (5 mm), released, < 2 cm/s"
+    radius, height, mass = 0.028, 0.13, 0.2
+    xy_tol, z_tol, min_cos, max_speed = 0.005, 0.005, 0.99, 0.02
+
+    def build(self, env, rng):
+        face_x = rng.uniform(0.57, 0.63)
+        target = np.array([face_x - self.radius, rng.uniform(-0.10, 0.10)])
+        start = np.array([rng.uniform(0.38, 0.46), rng.uniform(-0.12, 0.12)])
+        wall = add_box(env, (face_x + 0.01, 0.0, 0.06), (0.01, 0.22, 0.06), (0.55, 0.55, 0.6, 1))
+        add_marker(env, (*target, 0.0005), self.radius, (0.9, 0.2, 0.2, 1))
+        bottle = add_cylinder(env, (*start, self.height / 2), self.radius, self.height, BOTTLE_RGBA, self.mass)
+        return dict(bottle=bottle, wall=wall, target=target)
+
+    def success(self, env):
+        s = env.scene
+        pos, _ = env.body_pose(s["bottle"])
+        return bool(np.linalg.norm(pos[:2] - s["target"]) < self.xy_tol
+                    and axis_z(env, s["bottle"])[2] > self.min_cos
+                    and abs(pos[2] - self.height / 2) < self.z_tol
+                    and not env.finger_contacts(s["bottle"])
+                    and env.body_speed(s["bottle"]) < self.max_speed)
+
+    def expert(self, env):
+        s = env.scene
+        b = s["bottle"]
+        pos, _ = env.body_pose(b)
+        grasp_z = self.height - 0.035                 # palm underside clears the top (SPEC section 4)
+        down = top_down(0.0)
+        yield from move_to(env, (pos[0], pos[1], grasp_z + 0.08), down, width=PANDA_MAX_WIDTH)
+        yield from move_to(env, (pos[0], pos[1], grasp_z), down, speed=0.08)
+        yield from grasp(env, b)
+        yield from lift(env, 0.03)
+        tx, ty = s["target"]
+        yield from move_to(env, (tx - 0.025, ty, grasp_z + 0.03), speed=0.12)
+        yield from move_to(env, (tx - 0.025, ty, grasp_z + 0.004), speed=0.05)
+        # slide toward the wall until the bottle touches it: contact, not geometry, ends the approach
+        yield from move_to(env, (tx + 0.01, ty, grasp_z + 0.004), speed=0.03, until=contact_with(env, b, s["wall"]))
+        yield from move_to(env, env.fk(env.last_action[:7])[0] - (0.0, 0.0, 0.006), speed=0.02,
+                           until=contact_with(env, b, env.table))
+        yield from release(env, width=PANDA_MAX_WIDTH, calls=4)
+        yield from lift(env, 0.08)
+        yield from hold(env, 20)
+
+
+# ----------------------------------------------------------------------------- episodes
+
+@dataclass
+class Episode:
+    """One expert run as the recorder stores it (frames every frame_every calls)."""
+    task: str
+    seed: int
+    success: bool
+    qpos: np.ndarray                      # (T, 8) float32
+    images: dict[str, np.ndarray]         # name -> (T, H, W, 3) uint8 (empty when not rendered)
+    action: np.ndarray                    # (T, 8) float32: action of policy call frame_every * t
+    action_calls: np.ndarray              # (P, 8) float32: action of every policy call
+    final_state: np.ndarray = field(repr=False, default_factory=lambda: np.zeros(0))
+
+
+def run_expert(env: Env, seed: int, render: bool = True, policy: Iterator[np.ndarray] | None = None) -> Episode:
+    """Reset to `seed` and act until success (early stop), the horizon, or the expert gives up.
+
+    Frame t is the observation the policy sees at call frame_every * t and
+    `action` holds the action commanded at that call (ACT layout), so only
+    every frame_every-th observation is rendered. `policy` replaces the
+    expert (replay, perturbation tests); it may use env.last_action.
+    """
+    fe = env.sim.frame_every
+    obs = env.reset(seed, render=render)
+    actions = env.task.expert(env) if policy is None else policy
+    qpos, images, stored, calls = [], {}, [], []
+    while not env.success() and env.calls < env.horizon:
+        a = next(actions, None)
+        if a is None:
+            break
+        a = np.asarray(a, np.float32)
+        if env.calls % fe == 0:
+            qpos.append(obs["qpos"])
+            stored.append(a)
+            for k, v in obs["images"].items():
+                images.setdefault(k, []).append(v)
+        calls.append(a)
+        obs = env.step(a, render=render and (env.calls + 1) % fe == 0)
+    return Episode(env.task.name, int(seed), env.success(), np.array(qpos, np.float32).reshape(-1, 8),
+                   {k: np.stack(v) for k, v in images.items()}, np.array(stored, np.float32).reshape(-1, 8),
+                   np.array(calls, np.float32).reshape(-1, 8), env.state_vector())
+
+
+def replay(env: Env, seed: int, action_calls: np.ndarray) -> Episode:
+    """Run recorded per-call actions from the same reset (verification, render off)."""
+    return run_expert(env, seed, render=False, policy=iter(np.asarray(action_calls, np.float32)))

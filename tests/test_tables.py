@@ -1,0 +1,209 @@
+"""evaluate.py, tables half: results files, Table 1 / Table 2 formatting rules, Fig. 3 PNG, the CLI."""
+from __future__ import annotations
+
+import json
+import os
+from fractions import Fraction
+
+import pytest
+from PIL import Image
+
+import evaluate as ev
+from evaluate import (RolloutResult, TableConfig, append_result, cell_text, percent, rank_marks, read_results,
+                      results_path, table1, table2, tally, to_latex, to_markdown, write_tables)
+
+
+def write_results(root, task: str, condition: str, successes: list[bool], first_episode=50, predicate="v1",
+                  seed_offset=1000) -> str:
+    path = results_path(str(root), task, condition)
+    for i, ok in enumerate(successes):
+        e = first_episode + i
+        append_result(path, RolloutResult(episode=e, seed=seed_offset + e, success=ok, steps=120, seconds=3.5,
+                                          checkpoint=f"sha-{task}-{condition}", predicate_version=predicate))
+    return path
+
+
+def k_of_n(k: int, n: int) -> list[bool]:
+    return [True] * k + [False] * (n - k)
+
+
+# ---------------------------------------------------------------------------
+# Marking rules
+# ---------------------------------------------------------------------------
+
+def test_two_tied_best_both_bold_next_distinct_underlined():
+    rates = [Fraction(k, 50) for k in (10, 7, 10, 3, 7)]
+    assert rank_marks(rates) == ["best", "second", "best", "", "second"]
+
+
+def test_all_equal_all_bold_nothing_underlined():
+    assert rank_marks([Fraction(4, 50)] * 5) == ["best"] * 5
+    assert rank_marks([Fraction(0, 50)] * 3) == ["best"] * 3
+
+
+def test_second_is_the_next_distinct_value_not_the_second_cell():
+    # three tied at the top: the underline goes to the next lower value, never to a tied best
+    assert rank_marks([Fraction(5), Fraction(5), Fraction(5), Fraction(1), Fraction(0)]) == \
+        ["best", "best", "best", "second", ""]
+    # the same rate from different n is a tie
+    assert rank_marks([Fraction(1, 2), Fraction(25, 50), Fraction(1, 3)]) == ["best", "best", "second"]
+
+
+def test_missing_cells_never_marked_and_second_can_be_switched_off():
+    assert rank_marks([None, Fraction(1, 5), None, Fraction(2, 5)]) == ["", "second", "", "best"]
+    assert rank_marks([None, None]) == ["", ""]
+    assert rank_marks([Fraction(1, 5), Fraction(2, 5)], second=False) == ["", "best"]
+
+
+# ---------------------------------------------------------------------------
+# Percentages
+# ---------------------------------------------------------------------------
+
+def test_percentages_and_rounding():
+    assert cell_text(21, 50) == "21/50, 42%"
+    assert cell_text(0, 50) == "0/50, 0%" and cell_text(50, 50) == "50/50, 100%"
+    assert cell_text(1, 3) == "1/3, 33.3%"                  # not a whole percent -> one decimal
+    assert percent(52, 350, 1) == "14.9%" and percent(70, 350, 1) == "20.0%"
+    assert percent(1, 16, 1) == "6.3%"                      # 6.25 rounds half up (float round() gives 6.2)
+    assert percent(1, 8, 0) == "13%" and percent(3, 8, 0) == "38%"
+    assert percent(2, 3, 2) == "66.67%"
+
+
+# ---------------------------------------------------------------------------
+# Results files
+# ---------------------------------------------------------------------------
+
+def test_truncated_last_line_ignored_and_cut_before_the_next_append(tmp_path):
+    path = write_results(tmp_path, "put_shelf", "ifm", [True, False, True])
+    with open(path, "ab") as f:
+        f.write(b'{"episode": 53, "seed": 10')                 # a rollout in flight when interrupted
+    records = read_results(path)
+    assert sorted(records) == [50, 51, 52]
+    write_results(tmp_path, "put_shelf", "ifm", [True], first_episode=53)
+    lines = open(path).read().splitlines()
+    assert len(lines) == 4 and all(json.loads(line)["episode"] == 50 + i for i, line in enumerate(lines))
+    assert sorted(read_results(path)) == [50, 51, 52, 53]
+
+
+def test_broken_line_in_the_middle_refused(tmp_path):
+    path = write_results(tmp_path, "put_shelf", "ifm", [True, True])
+    lines = open(path).read().splitlines()
+    with open(path, "w") as f:
+        f.write(lines[0] + "\n" + '{"episode": 7}' + "\n" + lines[1] + "\n")
+    with pytest.raises(ValueError, match=r"ifm\.jsonl:2: not a complete rollout record"):
+        read_results(path)
+
+
+def test_duplicate_episodes_counted_once(tmp_path):
+    write_results(tmp_path, "put_shelf", "oracle", [True, False])
+    write_results(tmp_path, "put_shelf", "oracle", [False, True])  # episodes 50, 51 again
+    t = tally(str(tmp_path))
+    assert t.counts["put_shelf", "oracle"] == (1, 2)                # first record of each episode wins
+
+
+def test_mismatched_mapping_or_predicate_refused(tmp_path):
+    write_results(tmp_path, "lift_can", "act", [True, True])
+    write_results(tmp_path, "lift_can", "ifm", [True, True], seed_offset=2000)
+    with pytest.raises(ValueError, match=r"ifm\.jsonl: episode 50 ran from reset seed 2050"):
+        tally(str(tmp_path))
+    os.remove(results_path(str(tmp_path), "lift_can", "ifm"))
+    write_results(tmp_path, "lift_can", "ifm", [True, True], predicate="v2")
+    with pytest.raises(ValueError, match="predicate 'v2'"):
+        tally(str(tmp_path))
+
+
+def test_no_results_refused(tmp_path):
+    with pytest.raises(FileNotFoundError, match="no results"):
+        tally(str(tmp_path))
+
+
+# ---------------------------------------------------------------------------
+# Tables
+# ---------------------------------------------------------------------------
+
+def small_benchmark(root) -> None:
+    """Two tasks x five conditions with hand-chosen counts out of 4 rollouts each."""
+    counts = {"put_shelf": {"act": 1, "zero-train": 2, "ifm": 3, "forced-zero": 2, "oracle": 3},
+              "lift_can": {"act": 0, "zero-train": 1, "ifm": 1, "forced-zero": 1, "oracle": 4}}
+    for task, row in counts.items():
+        for condition, k in row.items():
+            write_results(root, task, condition, k_of_n(k, 4))
+
+
+def test_table1_rows_marks_and_average_row(tmp_path):
+    small_benchmark(tmp_path)
+    t = tally(str(tmp_path))
+    table = table1(t, str(tmp_path))
+    assert table.header == ["Task", "UniVTAC-ACT*", "AFM Zero-Train", "IFM", "AFM Forced-Zero", "AFM Oracle"]
+    assert [label for label, _ in table.rows] == ["Put Shelf", "Lift Can"]      # the paper's row order
+    put_shelf = table.rows[0][1]
+    assert put_shelf == [("1/4, 25%", ""), ("2/4, 50%", "second"), ("3/4, 75%", "best"),
+                         ("2/4, 50%", "second"), ("3/4, 75%", "best")]
+    lift_can = table.rows[1][1]
+    assert [m for _, m in lift_can] == ["", "second", "second", "second", "best"]
+    label, average = table.summary[0]
+    assert label == "Average"
+    assert average == [("1/8, 12.5%", ""), ("3/8, 37.5%", ""), ("4/8, 50.0%", "second"),
+                       ("3/8, 37.5%", ""), ("7/8, 87.5%", "best")]            # totals over tasks, re-ranked
+
+    md = to_markdown(table)
+    assert "| Put Shelf | 1/4, 25% | <ins>2/4, 50%</ins> | **3/4, 75%** | <ins>2/4, 50%</ins> | **3/4, 75%** |" in md
+    tex = to_latex(table)
+    assert "Average & 1/8, 12.5\\% & 3/8, 37.5\\% & \\underline{4/8, 50.0\\%} & " \
+           "3/8, 37.5\\% & \\textbf{7/8, 87.5\\%} \\\\" in tex
+    assert tex.count("\\midrule") == 2 and "\\toprule" in tex and "\\bottomrule" in tex
+
+
+def test_table1_missing_cell_and_partial_counts(tmp_path):
+    write_results(tmp_path, "insert_hole", "act", k_of_n(1, 3))
+    write_results(tmp_path, "insert_hole", "oracle", k_of_n(2, 3))
+    table = table1(tally(str(tmp_path)), str(tmp_path))
+    cells = table.rows[0][1]
+    assert cells[0] == ("1/3, 33.3%", "second") and cells[4] == ("2/3, 66.7%", "best")
+    assert cells[1] == (ev.MISSING, "") and cells[2] == (ev.MISSING, "")
+
+
+def test_table2_family_averages(tmp_path):
+    small_benchmark(tmp_path)
+    table = table2(tally(str(tmp_path)), str(tmp_path))
+    assert table.header == ["", "Zero-Train", "IFM", "Forced-Zero", "Oracle"]
+    assert table.rows[0] == ("Successes", [("3/8", ""), ("4/8", ""), ("3/8", ""), ("7/8", "")])
+    assert table.rows[1] == ("Average SR", [("37.5%", ""), ("50.0%", ""), ("37.5%", ""), ("87.5%", "best")])
+    assert "across 32 rollouts" in table.caption                     # the family only, not the baseline
+
+
+def test_outputs_written_with_footer_and_figure_size(tmp_path):
+    small_benchmark(tmp_path)
+    cfg = TableConfig(figure_size=(640, 400))
+    paths = write_tables(str(tmp_path), cfg=cfg)
+    names = sorted(os.path.basename(p) for p in paths)
+    assert names == ["fig3_family.png", "table1.md", "table1.tex", "table2.md", "table2.tex"]
+    digest = tally(str(tmp_path)).mapping_digest()[:12]
+    for name in names[1:]:
+        text = open(tmp_path / name).read()
+        assert "not the paper's numbers" in text and digest in text and "predicate v1" in text
+        assert "--tables-only --results" in text
+    img = Image.open(tmp_path / "fig3_family.png")
+    assert img.format == "PNG" and img.size == (640, 400)
+    red = sum(1 for px in img.convert("RGB").getdata() if px == (200, 30, 30))
+    assert red > 100                                                 # the dashed UniVTAC-ACT* line is drawn
+    assert not any(f.startswith(".tmp_") for f in os.listdir(tmp_path))  # atomic writes left no temp file
+
+
+def test_figure_without_baseline_has_no_dashed_line(tmp_path):
+    write_results(tmp_path, "put_shelf", "oracle", k_of_n(2, 4))
+    img = ev.family_chart(tally(str(tmp_path)), str(tmp_path))
+    assert img.size == TableConfig().figure_size
+    assert (200, 30, 30) not in set(img.convert("RGB").getdata())
+
+
+def test_cli_tables_only(tmp_path, capsys):
+    small_benchmark(tmp_path)
+    assert ev.main(["--tables-only", "--results", str(tmp_path), "--task", "lift_can"]) == 0
+    out = capsys.readouterr().out
+    assert "| Lift Can |" in out and "Put Shelf" not in out
+    assert ev.main(["--tables-only", "--results", str(tmp_path), "--task", "lift_cam"]) == 2
+    err = capsys.readouterr().err
+    assert "--task lift_cam: unknown task" in err and err.count("\n") == 1
+    with pytest.raises(SystemExit):
+        ev.main(["--results", str(tmp_path)])

@@ -1,0 +1,527 @@
+"""The ACT policy: the UniVTAC-ACT* baseline and its AFM-family integration (paper Sec. III-C, IV-C/D).
+
+One class, four arms:
+  'act'         the baseline: CVAE on (latent 32, KL weight 10; z = 0 at inference),
+                memory [latent, proprio, current tokens], loss = masked L1 + kl_weight * KL.
+  'afm', 'ifm'  CVAE off (z = 0 always), 12 gated future slots from afm.py with the route
+                of Eq. 9 / Eq. 10, memory of Eq. 11, loss = masked L1 only (Eq. 12).
+  'zero-train'  as 'afm', but literal (B, 12, D) zeros replace the encoded future before
+                the future modules; it never reads future data.
+plus the evaluation switch ``forced_zero=True`` (AFM Forced-Zero): every slot zeroed.
+
+The AFM family starts from a trained baseline: ``ACTPolicy.from_baseline``.
+
+Three known quirks of the public ACT code (SPEC section 7), and what this file does:
+  1. ACT reads the FIRST decoder layer's output (hs[0]), so 6 of its 7 decoder layers never
+     touch the loss. We read the LAST layer: the paper's model is a 7-layer decoder
+     (TransformerDecoder.forward; test_decoder_reads_last_layer).
+  2. ACT's masked L1 divides by all entries, padded ones included. That is literally the
+     paper's Eq. 12, mean(|a_hat - a| * 1_not-pad), so we keep it: with a fixed chunk the
+     denominator is the constant B * chunk * action_dim, and chunks running past the episode
+     end simply weigh less (ACTPolicy.loss; test_l1_divides_by_all_entries).
+  3. ACT's temporal ensembling gives the OLDEST prediction the largest weight. The paper
+     says exp(-0.01 * age); we read age as policy calls since the chunk was predicted, so
+     the NEWEST prediction weighs most. ACTConfig.temporal_agg_weigh_newest=False restores
+     ACT's ordering (ChunkAggregator; test_aggregator_hand_worked).
+
+Weights start random here (no downloads): ACTConfig.camera_weights / tactile_weights take a
+local torchvision resnet18 state_dict file when one is available.
+"""
+from __future__ import annotations
+
+import argparse
+import math
+import os
+from collections import OrderedDict
+from dataclasses import dataclass, replace
+
+import torch
+import torch.nn.functional as F
+import torchvision
+from torch import Tensor, nn
+from torchvision.ops import FrozenBatchNorm2d
+
+from afm import AFMConfig, FutureMemory
+
+ARMS = ("act", "afm", "ifm", "zero-train")
+ROUTE_OF_ARM = {"afm": "afm", "ifm": "ifm", "zero-train": "afm"}   # AFM Zero-Train keeps the AFM route
+IMAGENET_MEAN = (0.485, 0.456, 0.406)
+IMAGENET_STD = (0.229, 0.224, 0.225)
+
+
+@dataclass
+class ACTConfig:
+    chunk_size: int = 50                # action queries; the decoder emits a (B, 50, 8) normalised chunk
+    action_dim: int = 8                 # 7 joint targets + gripper width
+    state_dim: int = 8                  # qpos: 7 joints + gripper width
+    hidden_dim: int = 512
+    n_heads: int = 8                    # head dim = hidden / heads = 64 (the sqrt(64) of Eq. 6)
+    enc_layers: int = 4
+    dec_layers: int = 7
+    dim_feedforward: int = 3200
+    dropout: float = 0.1
+    latent_dim: int = 32                # CVAE latent (baseline only)
+    kl_weight: float = 10.0             # baseline only; the AFM family has no KL term (Eq. 12)
+    temporal_agg_decay: float = 0.01    # rollout ensemble weight exp(-0.01 * age)
+    temporal_agg_weigh_newest: bool = True   # quirk 3: True = paper reading; False = ACT code (oldest weighs most)
+    cameras: tuple[str, ...] = ("cam_high",)            # ('cam_high', 'cam_wrist') for insert_tube, lift_can
+    tactile: tuple[str, ...] = ("tac_left", "tac_right")  # first = L, second = R in the AFM family
+    camera_weights: str | None = None   # torchvision resnet18 state_dict read when a baseline is built; None = random
+    tactile_weights: str | None = None  # UniVTAC uses tactile-reconstruction weights; we have none: random
+
+    def __post_init__(self) -> None:
+        self.cameras, self.tactile = tuple(self.cameras), tuple(self.tactile)   # JSON round trips give lists
+        for name in ("chunk_size", "action_dim", "state_dim", "hidden_dim", "n_heads", "enc_layers",
+                     "dec_layers", "dim_feedforward", "latent_dim"):
+            if int(getattr(self, name)) < 1:
+                raise ValueError(f"ACTConfig.{name}={getattr(self, name)} must be a positive integer")
+        if self.hidden_dim % self.n_heads:
+            raise ValueError(f"ACTConfig.hidden_dim={self.hidden_dim} must be divisible by n_heads={self.n_heads} "
+                             "(head dim = hidden / heads, 512 / 8 = 64 in the paper)")
+        if self.hidden_dim % 4:
+            raise ValueError(f"ACTConfig.hidden_dim={self.hidden_dim} must be a multiple of 4 "
+                             "(the 2-D sine embedding splits it into sin/cos halves for y and x)")
+        if not 0.0 <= self.dropout < 1.0:
+            raise ValueError(f"ACTConfig.dropout={self.dropout} must be in [0, 1)")
+        if self.kl_weight < 0 or self.temporal_agg_decay < 0:
+            raise ValueError("ACTConfig.kl_weight and temporal_agg_decay must be >= 0")
+        if not self.cameras:
+            raise ValueError("ACTConfig.cameras is empty: give at least one camera, e.g. ('cam_high',)")
+        names = self.cameras + self.tactile
+        if len(set(names)) != len(names):
+            raise ValueError(f"ACTConfig stream names must be distinct, got cameras={self.cameras} "
+                             f"tactile={self.tactile}")
+
+    @property
+    def streams(self) -> tuple[str, ...]:
+        return self.cameras + self.tactile
+
+
+# ---------------------------------------------------------------------------- encoders
+
+def resnet18_trunk(weights: str | None) -> nn.Sequential:
+    """torchvision ResNet-18 up to layer4 (512 channels, stride 32) with frozen batch norm (ACT/DETR).
+
+    FrozenBatchNorm2d keeps its statistics and affine as buffers: they never
+    train and never update, in the baseline as in the AFM family. With random
+    weights it is the identity, which keeps feature scales moderate here
+    (measured std about 1.6 at layer4 on 64x64 inputs). Unlike DETR we train the
+    stem and layer1 in the baseline too: random low-level filters are no prior
+    worth keeping.
+    """
+    net = torchvision.models.resnet18(weights=None, norm_layer=FrozenBatchNorm2d)
+    if weights is not None:
+        if not os.path.isfile(weights):
+            raise FileNotFoundError(f"backbone weights file {weights!r} not found: give a torchvision resnet18 "
+                                    "state_dict (.pth) or None for random weights")
+        state = {k: v for k, v in torch.load(weights, map_location="cpu", weights_only=True).items()
+                 if not k.startswith("fc.")}
+        missing, unexpected = net.load_state_dict(state, strict=False)
+        missing = [k for k in missing if not k.startswith("fc.")]
+        if missing or unexpected:
+            raise ValueError(f"{weights!r} is not a resnet18 state_dict (missing {missing[:3]}, "
+                             f"unexpected {unexpected[:3]})")
+    return nn.Sequential(OrderedDict(list(net.named_children())[:-2]))   # drop avgpool, fc
+
+
+class ImageNorm(nn.Module):
+    """[0, 1] RGB -> ImageNet-normalised, inside the model so every caller feeds the same thing."""
+
+    def __init__(self):
+        super().__init__()
+        self.register_buffer("mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
+        self.register_buffer("std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
+
+    def forward(self, x: Tensor) -> Tensor:
+        return (x - self.mean) / self.std
+
+
+class CameraEncoder(nn.Module):
+    """ResNet-18 -> 1x1 conv to hidden: spatial tokens (ACT's image path)."""
+
+    def __init__(self, hidden_dim: int, weights: str | None = None):
+        super().__init__()
+        self.norm = ImageNorm()
+        self.backbone = resnet18_trunk(weights)
+        self.proj = nn.Conv2d(512, hidden_dim, kernel_size=1)
+
+    def forward(self, img: Tensor) -> Tensor:             # (B, 3, H, W) -> (B, D, H/32, W/32)
+        return self.proj(self.backbone(self.norm(img)))
+
+
+class TactileEncoder(nn.Module):
+    """ResNet-18 -> global average pool -> linear: ONE token per sensor (as UniVTAC)."""
+
+    def __init__(self, hidden_dim: int, weights: str | None = None):
+        super().__init__()
+        self.norm = ImageNorm()
+        self.backbone = resnet18_trunk(weights)
+        self.proj = nn.Linear(512, hidden_dim)
+
+    def forward(self, img: Tensor) -> Tensor:             # (B, 3, h, w) -> (B, D)
+        return self.proj(self.backbone(self.norm(img)).mean(dim=(-2, -1)))
+
+
+def sine_pos_2d(h: int, w: int, dim: int, device: torch.device | None = None) -> Tensor:
+    """DETR's normalised 2-D sine embedding (ACT: PositionEmbeddingSine(dim/2, normalize=True)). -> (h*w, dim)."""
+    half = dim // 2
+    y = torch.arange(1, h + 1, dtype=torch.float32, device=device) / (h + 1e-6) * 2 * math.pi
+    x = torch.arange(1, w + 1, dtype=torch.float32, device=device) / (w + 1e-6) * 2 * math.pi
+    dim_t = 10000 ** (2 * (torch.arange(half, device=device) // 2) / half)
+
+    def embed(t: Tensor) -> Tensor:                        # (n,) -> (n, half), interleaved sin/cos
+        a = t[:, None] / dim_t
+        return torch.stack((a[:, 0::2].sin(), a[:, 1::2].cos()), dim=-1).flatten(1)
+
+    pos = torch.cat([embed(y)[:, None].expand(h, w, half), embed(x)[None].expand(h, w, half)], dim=-1)
+    return pos.flatten(0, 1)                               # row-major, like features.flatten(2)
+
+
+def sine_pos_1d(n: int, dim: int) -> Tensor:
+    """The fixed sinusoid table of ACT's CVAE encoder. -> (n, dim)."""
+    i = torch.arange(dim)
+    angle = torch.arange(n, dtype=torch.float32)[:, None] / 10000 ** (2 * (i // 2) / dim)
+    return torch.where(i % 2 == 0, angle.sin(), angle.cos())
+
+
+# ---------------------------------------------------------------------------- transformer (DETR / ACT, post-norm)
+
+class EncoderLayer(nn.Module):
+    """Post-norm encoder layer; positions are added to queries and keys at every layer (DETR)."""
+
+    def __init__(self, d: int, heads: int, ff: int, dropout: float):
+        super().__init__()
+        self.attn = nn.MultiheadAttention(d, heads, dropout=dropout, batch_first=True)
+        self.ff = nn.Sequential(nn.Linear(d, ff), nn.ReLU(), nn.Dropout(dropout), nn.Linear(ff, d))
+        self.norm1, self.norm2 = nn.LayerNorm(d), nn.LayerNorm(d)
+        self.drop = nn.Dropout(dropout)
+
+    def forward(self, x: Tensor, pos: Tensor, pad: Tensor | None = None) -> Tensor:   # (B, S, D)
+        qk = x + pos
+        x = self.norm1(x + self.drop(self.attn(qk, qk, x, key_padding_mask=pad, need_weights=False)[0]))
+        return self.norm2(x + self.drop(self.ff(x)))
+
+
+class DecoderLayer(nn.Module):
+    def __init__(self, d: int, heads: int, ff: int, dropout: float):
+        super().__init__()
+        self.self_attn = nn.MultiheadAttention(d, heads, dropout=dropout, batch_first=True)
+        self.cross_attn = nn.MultiheadAttention(d, heads, dropout=dropout, batch_first=True)
+        self.ff = nn.Sequential(nn.Linear(d, ff), nn.ReLU(), nn.Dropout(dropout), nn.Linear(ff, d))
+        self.norm1, self.norm2, self.norm3 = nn.LayerNorm(d), nn.LayerNorm(d), nn.LayerNorm(d)
+        self.drop = nn.Dropout(dropout)
+
+    def forward(self, tgt: Tensor, memory: Tensor, query_pos: Tensor, mem_pos: Tensor) -> Tensor:
+        q = tgt + query_pos
+        tgt = self.norm1(tgt + self.drop(self.self_attn(q, q, tgt, need_weights=False)[0]))
+        read = self.cross_attn(tgt + query_pos, memory + mem_pos, memory, need_weights=False)[0]
+        tgt = self.norm2(tgt + self.drop(read))
+        return self.norm3(tgt + self.drop(self.ff(tgt)))
+
+
+class TransformerEncoder(nn.Module):
+    def __init__(self, n_layers: int, d: int, heads: int, ff: int, dropout: float):
+        super().__init__()
+        self.layers = nn.ModuleList(EncoderLayer(d, heads, ff, dropout) for _ in range(n_layers))
+
+    def forward(self, x: Tensor, pos: Tensor, pad: Tensor | None = None) -> Tensor:
+        for layer in self.layers:
+            x = layer(x, pos, pad)
+        return x
+
+
+class TransformerDecoder(nn.Module):
+    def __init__(self, n_layers: int, d: int, heads: int, ff: int, dropout: float):
+        super().__init__()
+        self.layers = nn.ModuleList(DecoderLayer(d, heads, ff, dropout) for _ in range(n_layers))
+        self.norm = nn.LayerNorm(d)
+
+    def forward(self, tgt: Tensor, memory: Tensor, query_pos: Tensor, mem_pos: Tensor) -> Tensor:
+        for layer in self.layers:
+            tgt = layer(tgt, memory, query_pos, mem_pos)
+        return self.norm(tgt)   # quirk 1: the LAST layer's output (ACT returns the first layer's)
+
+
+class CVAEEncoder(nn.Module):
+    """ACT's action encoder over [CLS, qpos, a_1..a_k] with a padding mask -> (mu, logvar). Baseline only."""
+
+    def __init__(self, cfg: ACTConfig):
+        super().__init__()
+        d = cfg.hidden_dim
+        self.cls = nn.Embedding(1, d)
+        self.qpos_proj = nn.Linear(cfg.state_dim, d)
+        self.action_proj = nn.Linear(cfg.action_dim, d)
+        self.encoder = TransformerEncoder(cfg.enc_layers, d, cfg.n_heads, cfg.dim_feedforward, cfg.dropout)
+        self.latent_proj = nn.Linear(d, 2 * cfg.latent_dim)
+        self.register_buffer("pos", sine_pos_1d(2 + cfg.chunk_size, d)[None], persistent=False)
+
+    def forward(self, qpos: Tensor, actions: Tensor, is_pad: Tensor) -> tuple[Tensor, Tensor]:
+        B = qpos.shape[0]
+        x = torch.cat([self.cls.weight.expand(B, 1, -1), self.qpos_proj(qpos)[:, None],
+                       self.action_proj(actions)], dim=1)                      # (B, 2 + k, D)
+        pad = torch.cat([is_pad.new_zeros(B, 2), is_pad], dim=1)               # (B, 2 + k)
+        mu, logvar = self.latent_proj(self.encoder(x, self.pos, pad)[:, 0]).chunk(2, dim=-1)
+        return mu, logvar
+
+
+def kl_divergence(mu: Tensor, logvar: Tensor) -> Tensor:
+    """KL(N(mu, sigma) || N(0, 1)) summed over latent dims, averaged over the batch (ACT)."""
+    return (-0.5 * (1 + logvar - mu.pow(2) - logvar.exp())).sum(dim=1).mean()
+
+
+# ---------------------------------------------------------------------------- the policy
+
+class ACTPolicy(nn.Module):
+    """ACT with per-stream ResNet-18 encoders; the AFM family adds the future memory of afm.py.
+
+    Inputs (CONTRACT.md): qpos (B, 8) normalised; images name -> (B, 3, H, W) in [0, 1];
+    actions (B, chunk, 8) normalised; is_pad (B, chunk) bool; future name -> (B, N, 3, H, W)
+    plus 'phase' (B, N) and 'mask' (B, N) bool. Output 'a_hat' (B, chunk, 8) normalised.
+    """
+
+    def __init__(self, cfg: ACTConfig, arm: str = "act", afm_cfg: AFMConfig | None = None):
+        super().__init__()
+        if arm not in ARMS:
+            raise ValueError(f"unknown arm {arm!r}: use one of {', '.join(ARMS)}")
+        self.cfg, self.arm = cfg, arm
+        d = cfg.hidden_dim
+        build_weights = arm == "act"     # the AFM family gets its encoders from the baseline, not from a file
+        self.current_cams = nn.ModuleDict(
+            {n: CameraEncoder(d, cfg.camera_weights if build_weights else None) for n in cfg.cameras})
+        self.current_tacs = nn.ModuleDict(
+            {n: TactileEncoder(d, cfg.tactile_weights if build_weights else None) for n in cfg.tactile})
+        self.state_proj = nn.Linear(cfg.state_dim, d)
+        self.latent_out_proj = nn.Linear(cfg.latent_dim, d)     # z = 0 gives z0 = its bias (Eq. 11)
+        self.latent_proprio_pos = nn.Embedding(2, d)             # learned positions of the latent and proprio tokens
+        self.tactile_pos = nn.Embedding(max(1, len(cfg.tactile)), d)
+        self.encoder = TransformerEncoder(cfg.enc_layers, d, cfg.n_heads, cfg.dim_feedforward, cfg.dropout)
+        self.decoder = TransformerDecoder(cfg.dec_layers, d, cfg.n_heads, cfg.dim_feedforward, cfg.dropout)
+        self.query_embed = nn.Embedding(cfg.chunk_size, d)
+        self.action_head = nn.Linear(d, cfg.action_dim)
+        if arm == "act":
+            self.cvae = CVAEEncoder(cfg)
+            self.afm_cfg = None
+            return
+        self.afm_cfg = afm_cfg if afm_cfg is not None else AFMConfig(route=ROUTE_OF_ARM[arm])
+        if self.afm_cfg.route != ROUTE_OF_ARM[arm]:
+            raise ValueError(f"arm {arm!r} needs AFMConfig(route={ROUTE_OF_ARM[arm]!r}), "
+                             f"got route={self.afm_cfg.route!r}")
+        # deep copies first (trainable), then freeze the current encoders and the state projection
+        self.future = FutureMemory(self.afm_cfg, d, cfg.n_heads, self.current_cams, self.current_tacs)
+        for module in self.frozen_modules():
+            module.requires_grad_(False)
+
+    def frozen_modules(self) -> list[nn.Module]:
+        """Frozen in the AFM family (paper Sec. III-C): current encoders and the state projection."""
+        return [] if self.arm == "act" else [self.current_cams, self.current_tacs, self.state_proj]
+
+    @classmethod
+    def from_baseline(cls, baseline: "ACTPolicy", arm: str, afm_cfg: AFMConfig | None = None) -> "ACTPolicy":
+        """An AFM-family policy initialised from a trained baseline (paper Sec. IV-D).
+
+        Every shared weight is copied (new storage); the future encoders become
+        copies of the baseline's trained current encoders; the CVAE is dropped.
+        """
+        if baseline.arm != "act":
+            raise ValueError(f"from_baseline needs an 'act' policy, got arm {baseline.arm!r}")
+        policy = cls(replace(baseline.cfg, camera_weights=None, tactile_weights=None), arm, afm_cfg)
+        shared = {k: v for k, v in baseline.state_dict().items() if not k.startswith("cvae.")}
+        missing, unexpected = policy.load_state_dict(shared, strict=False)
+        assert not unexpected and all(k.startswith("future.") for k in missing), (missing, unexpected)
+        for src, dst in ((policy.current_cams, policy.future.encoders.cams),
+                         (policy.current_tacs, policy.future.encoders.tacs)):
+            dst.load_state_dict(src.state_dict())
+        return policy
+
+    # -- memory ----------------------------------------------------------------
+    def current_memory(self, qpos: Tensor, images: dict[str, Tensor]) -> tuple[Tensor, Tensor, Tensor]:
+        """-> proprio token q (B, D), M_current (B, M, D) = [camera tokens..., tactile tokens], its pos (M, D)."""
+        tokens, pos = [], []
+        for name, enc in self.current_cams.items():
+            f = enc(images[name])                                               # (B, D, h, w)
+            tokens.append(f.flatten(2).transpose(1, 2))                         # (B, h*w, D)
+            pos.append(sine_pos_2d(f.shape[-2], f.shape[-1], f.shape[1], f.device))
+        if self.current_tacs:
+            tokens.append(torch.stack([enc(images[n]) for n, enc in self.current_tacs.items()], dim=1))  # (B, T, D)
+            pos.append(self.tactile_pos.weight[:len(self.current_tacs)])
+        return self.state_proj(qpos), torch.cat(tokens, dim=1), torch.cat(pos, dim=0)
+
+    def memory(self, qpos: Tensor, images: dict[str, Tensor], latent: Tensor,
+               slots: Tensor | None) -> tuple[Tensor, Tensor]:
+        """ACT encoder input and positions. -> (B, S, D), (S, D).
+
+        Baseline: [latent, q, M_current]. AFM family, Eq. 11: [z0 + s1, q, s2, ..., s12, M_current].
+        The slots add no position embedding of their own (the paper gives none):
+        s1 rides on the latent position, s2..s12 carry position 0, and each slot's
+        identity is in its content (own query, own anchor, own route).
+        """
+        q, current, current_pos = self.current_memory(qpos, images)
+        lp = self.latent_proprio_pos.weight                                       # (2, D)
+        if slots is None:
+            return (torch.cat([latent[:, None], q[:, None], current], dim=1),
+                    torch.cat([lp, current_pos], dim=0))
+        mem = torch.cat([(latent + slots[:, 0])[:, None], q[:, None], slots[:, 1:], current], dim=1)  # Eq. 11
+        pos = torch.cat([lp, lp.new_zeros(slots.shape[1] - 1, lp.shape[1]), current_pos], dim=0)
+        return mem, pos
+
+    def future_slots(self, batch: int, device: torch.device, future: dict[str, Tensor] | None,
+                     future_streams: dict[str, Tensor] | None,
+                     forced_zero: bool) -> tuple[Tensor, dict[str, Tensor] | None]:
+        """The 12 gated slots for this call, by arm and evaluation switch. -> (B, 12, D), diagnostics info."""
+        given = future is not None or future_streams is not None
+        if forced_zero or self.arm == "zero-train":
+            if given:
+                why = "forced_zero zeroes every slot" if forced_zero else "arm 'zero-train' never reads future data"
+                raise ValueError(f"{why}: pass future=None and future_streams=None")
+            if forced_zero:                                                      # AFM Forced-Zero
+                return torch.zeros(batch, self.afm_cfg.n_slots, self.cfg.hidden_dim, device=device), None
+            return self.future.read(*self.future.zero_input(batch, device))      # AFM Zero-Train
+        if future is not None and future_streams is not None:
+            raise ValueError("pass either future (images) or future_streams (encoded by encode_frames), not both")
+        if future_streams is not None:                                           # (b) on cached (a)
+            return self.future.read({m: future_streams[m] for m in ("H", "L", "R")},
+                                    future_streams["phase"], future_streams["mask"])
+        if future is None:
+            raise ValueError(f"arm {self.arm!r} reads oracle futures: pass future (or forced_zero=True)")
+        missing = [n for n in self.cfg.streams + ("phase", "mask") if n not in future]
+        if missing:
+            raise ValueError(f"future is missing {missing}; it needs {list(self.cfg.streams)} + 'phase', 'mask'")
+        return self.future(future)
+
+    def _check(self, qpos: Tensor, images: dict[str, Tensor]) -> None:
+        if qpos.ndim != 2 or qpos.shape[1] != self.cfg.state_dim:
+            raise ValueError(f"qpos must be (B, {self.cfg.state_dim}), got {tuple(qpos.shape)}")
+        for name in self.cfg.streams:
+            if name not in images:
+                raise ValueError(f"images is missing {name!r}; the policy reads {list(self.cfg.streams)}")
+            img = images[name]
+            if not img.is_floating_point() or img.ndim != 4 or img.shape[1] != 3:
+                raise ValueError(f"images[{name!r}] must be float (B, 3, H, W) in [0, 1], got {img.dtype} "
+                                 f"{tuple(img.shape)} (uint8 HWC frames: permute and divide by 255)")
+
+    # -- forward / loss --------------------------------------------------------
+    def forward(self, qpos: Tensor, images: dict[str, Tensor], actions: Tensor | None = None,
+                is_pad: Tensor | None = None, future: dict[str, Tensor] | None = None,
+                future_streams: dict[str, Tensor] | None = None, forced_zero: bool = False) -> dict:
+        """-> {'a_hat': (B, chunk, A), 'mu', 'logvar': (B, latent) or None, 'future_info': dict or None}.
+
+        Baseline: with actions the CVAE posterior gives z (training), without them z = 0.
+        AFM family: z = 0 always; actions are accepted and ignored, so one training loop serves every arm.
+        """
+        self._check(qpos, images)
+        B, dev = qpos.shape[0], qpos.device
+        mu = logvar = info = slots = None
+        if self.arm == "act":
+            if future is not None or future_streams is not None or forced_zero:
+                raise ValueError("arm 'act' (UniVTAC-ACT*) reads no future: pass future=None, forced_zero=False")
+            if actions is not None:
+                is_pad = is_pad if is_pad is not None else torch.zeros(actions.shape[:2], dtype=torch.bool, device=dev)
+                mu, logvar = self.cvae(qpos, actions, is_pad)
+                z = mu + (0.5 * logvar).exp() * torch.randn_like(mu)             # reparameterisation
+            else:
+                z = torch.zeros(B, self.cfg.latent_dim, device=dev)
+        else:
+            z = torch.zeros(B, self.cfg.latent_dim, device=dev)                  # CVAE disabled: z = 0 always
+            slots, info = self.future_slots(B, dev, future, future_streams, forced_zero)
+        mem, pos = self.memory(qpos, images, self.latent_out_proj(z), slots)
+        mem = self.encoder(mem, pos)
+        tgt = torch.zeros(B, self.cfg.chunk_size, self.cfg.hidden_dim, device=dev)   # DETR: zero targets
+        hs = self.decoder(tgt, mem, self.query_embed.weight[None], pos)          # (B, chunk, D)
+        return {"a_hat": self.action_head(hs), "mu": mu, "logvar": logvar, "future_info": info}
+
+    def loss(self, out: dict, actions: Tensor, is_pad: Tensor) -> dict[str, Tensor]:
+        """Eq. 12: mean(|a_hat - a| * 1_not-pad) over ALL entries (quirk 2); the baseline adds kl_weight * KL."""
+        valid = (~is_pad).unsqueeze(-1).to(actions.dtype)                        # (B, chunk, 1)
+        l1 = ((out["a_hat"] - actions).abs() * valid).mean()
+        if self.arm != "act":
+            return {"loss": l1, "l1": l1}
+        if out["mu"] is None:
+            raise ValueError("the baseline loss needs the CVAE posterior: call forward with actions and is_pad")
+        kl = kl_divergence(out["mu"], out["logvar"])
+        return {"loss": l1 + self.cfg.kl_weight * kl, "l1": l1, "kl": kl}
+
+    def diagnostics(self, out: dict) -> dict[str, float]:
+        """Gate tanh values, slot decorrelation and attention entropy (AFM family; {} for the baseline)."""
+        return {} if self.arm == "act" else self.future.diagnostics(out["future_info"])
+
+
+def param_groups(model: ACTPolicy, lr: float, weight_decay: float, gate_lr: float) -> list[dict]:
+    """AdamW groups (paper Sec. IV-D): gates (12 slot gates + three g_m) at gate_lr without weight
+    decay; every other trainable parameter at lr / weight_decay. Frozen parameters are left out."""
+    gate_ids = {id(p) for p in model.future.gate_parameters()} if model.arm != "act" else set()
+    trainable = [p for p in model.parameters() if p.requires_grad]
+    groups = [{"name": "default", "params": [p for p in trainable if id(p) not in gate_ids],
+               "lr": lr, "weight_decay": weight_decay}]
+    if gate_ids:
+        groups.append({"name": "gates", "params": [p for p in trainable if id(p) in gate_ids],
+                       "lr": gate_lr, "weight_decay": 0.0})
+    return groups
+
+
+class ChunkAggregator:
+    """Temporal ensembling over overlapping chunks at rollout: weight exp(-decay * age).
+
+    Called once per policy call with that call's chunk (chunk, A); returns the
+    action to execute now: the weighted mean over every stored chunk that covers
+    this call, age = calls since that chunk was predicted. weigh_newest=True (the
+    paper's reading) gives the newest prediction the largest weight;
+    weigh_newest=False reproduces ACT's code, where the oldest weighs most
+    (after normalisation, ACT's exp(-k * i) with i = 0 for the oldest equals exp(+k * age)).
+    """
+
+    def __init__(self, chunk_size: int, decay: float = 0.01, weigh_newest: bool = True):
+        self.chunk_size, self.decay, self.weigh_newest = chunk_size, decay, weigh_newest
+        self.reset()
+
+    @classmethod
+    def from_config(cls, cfg: ACTConfig) -> "ChunkAggregator":
+        return cls(cfg.chunk_size, cfg.temporal_agg_decay, cfg.temporal_agg_weigh_newest)
+
+    def reset(self) -> None:
+        """Forget every chunk (call at env reset)."""
+        self.t = 0
+        self.chunks: list[tuple[int, Tensor]] = []           # (call at which it was predicted, (chunk, A))
+
+    def weights(self, ages: Tensor) -> Tensor:
+        sign = -1.0 if self.weigh_newest else 1.0
+        w = torch.exp(sign * self.decay * ages)
+        return w / w.sum()
+
+    def __call__(self, chunk: Tensor) -> Tensor:
+        chunk = torch.as_tensor(chunk)
+        if chunk.ndim != 2 or chunk.shape[0] != self.chunk_size:
+            raise ValueError(f"ChunkAggregator expects one ({self.chunk_size}, action_dim) chunk per call, "
+                             f"got {tuple(chunk.shape)}")
+        self.chunks = [(t0, c) for t0, c in self.chunks if self.t - t0 < self.chunk_size] + [(self.t, chunk)]
+        ages = torch.tensor([self.t - t0 for t0, _ in self.chunks], dtype=chunk.dtype)       # oldest first
+        preds = torch.stack([c[self.t - t0] for t0, c in self.chunks])                     # (n, A)
+        self.t += 1
+        return (self.weights(ages)[:, None] * preds).sum(dim=0)
+
+
+def count_parameters(model: nn.Module) -> tuple[int, int]:
+    """-> (total, trainable)."""
+    params = list(model.parameters())
+    return sum(p.numel() for p in params), sum(p.numel() for p in params if p.requires_grad)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description="ACT / AFM policy utilities")
+    parser.add_argument("--params", action="store_true",
+                        help="print total and trainable parameter counts at the paper's sizes")
+    args = parser.parse_args()
+    if not args.params:
+        parser.print_help()
+        return
+    torch.set_num_threads(1)
+    print(f"{'model (paper sizes)':<34}{'total':>14}{'trainable':>14}")
+    for cameras in (("cam_high",), ("cam_high", "cam_wrist")):
+        baseline = ACTPolicy(ACTConfig(cameras=cameras))
+        for arm in ARMS:
+            model = baseline if arm == "act" else ACTPolicy.from_baseline(baseline, arm)
+            total, trainable = count_parameters(model)
+            print(f"{arm + ', ' + str(len(cameras)) + ' camera(s)':<34}{total:>14,}{trainable:>14,}")
+
+
+if __name__ == "__main__":
+    main()

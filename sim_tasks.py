@@ -410,12 +410,13 @@ def add_box(env: Env, pos, half, rgba, mass: float = 0.0, orn=(0, 0, 0, 1), fric
 
 
 def add_cylinder(env: Env, pos, radius: float, height: float, rgba, mass: float, orn=(0, 0, 0, 1),
-                 friction: float = 0.8, spinning_friction: float = 0.0) -> int:
+                 friction: float = 0.8, spinning_friction: float = 0.0, rolling_friction: float = 0.0) -> int:
     c = env.client
     col = p.createCollisionShape(p.GEOM_CYLINDER, radius=radius, height=height, physicsClientId=c)
     vis = p.createVisualShape(p.GEOM_CYLINDER, radius=radius, length=height, rgbaColor=rgba, physicsClientId=c)
     body = p.createMultiBody(mass, col, vis, pos, orn, physicsClientId=c)
-    p.changeDynamics(body, -1, lateralFriction=friction, spinningFriction=spinning_friction, physicsClientId=c)
+    p.changeDynamics(body, -1, lateralFriction=friction, spinningFriction=spinning_friction,
+                     rollingFriction=rolling_friction, physicsClientId=c)
     return body
 
 
@@ -592,6 +593,244 @@ class LiftBottle(Task):
         yield from release(env, width=PANDA_MAX_WIDTH, calls=4)
         yield from lift(env, 0.08)
         yield from hold(env, 20)
+
+
+
+def rotate_about(orn, axis, angle: float) -> np.ndarray:
+    """Quaternion `orn` rotated by `angle` about the world `axis`."""
+    r = p.getQuaternionFromAxisAngle(list(map(float, axis)), angle)
+    return np.array(p.multiplyTransforms((0, 0, 0), r, (0, 0, 0), orn)[1])
+
+
+@register
+class LiftCan(Task):
+    """Stand a lying can upright (UniVTAC's Lift Can: diameters 4/5/6 cm at random).
+
+    The can (height 0.10, 0.12 kg, diameter drawn from {0.04, 0.05, 0.06}) lies on
+    its side at x in [0.42, 0.52], y in [-0.10, 0.10], its axis yawed by
+    [-30, 30] degrees. The expert grasps it across the middle, lifts, turns the
+    hand 90 degrees about the finger axis, sets it down until table contact and
+    lets go.
+
+    Success (predicate version 1), all at once:
+      - the can's axis is within 8.1 degrees of vertical (|axis . z| > 0.99),
+      - its lower end is within 5 mm of the table (it stands on the table),
+      - no finger touches it and it moves slower than 2 cm/s (it stands by itself).
+    """
+    name = "lift_can"
+    cameras = ("cam_high", "cam_wrist")
+    horizon = 250
+    predicate_text = "can axis |a.z| > 0.99, lower end within 5 mm of the table, released, < 2 cm/s"
+    height, mass = 0.10, 0.12
+    diameters = (0.04, 0.05, 0.06)
+    z_tol, min_cos, max_speed = 0.005, 0.99, 0.02
+    max_place_x = 0.45                                # IK reach of the horizontal hand at can height
+
+    def build(self, env, rng):
+        radius = float(rng.choice(self.diameters)) / 2
+        psi = rng.uniform(-math.pi / 6, math.pi / 6)
+        xy = (rng.uniform(0.42, 0.52), rng.uniform(-0.10, 0.10))
+        # rolling friction: a frictionless lying cylinder in pybullet drifts into a roll on its own
+        can = add_cylinder(env, (*xy, radius), radius, self.height, (0.85, 0.25, 0.2, 1), self.mass,
+                           orn=quat((0.0, math.pi / 2, psi)), rolling_friction=0.002)
+        return dict(can=can, radius=radius, psi=psi)
+
+    def success(self, env):
+        can = env.scene["can"]
+        pos, _ = env.body_pose(can)
+        a = axis_z(env, can)
+        return bool(abs(a[2]) > self.min_cos
+                    and abs(pos[2] - self.height / 2) < self.z_tol
+                    and not env.finger_contacts(can)
+                    and env.body_speed(can) < self.max_speed)
+
+    def expert(self, env):
+        s = env.scene
+        can, r, psi = s["can"], s["radius"], s["psi"]
+        pos, _ = env.body_pose(can)
+        grasp_z = max(r - 0.008, 0.012)               # fingertips 11 mm below the target stay off the table
+        down = top_down(psi)                          # fingers close across the can's axis
+        yield from move_to(env, (pos[0], pos[1], grasp_z + 0.10), down, width=PANDA_MAX_WIDTH)
+        yield from move_to(env, (pos[0], pos[1], grasp_z), speed=0.08)
+        yield from grasp(env, can)
+        yield from lift(env, 0.12 - grasp_z)
+        closing = np.array([-math.sin(psi), math.cos(psi), 0.0])
+        # hand horizontal, pointing back at the robot (the forward-pointing branch needs joint 6
+        # beyond its limit this low); the can's axis turns vertical
+        upright = rotate_about(down, closing, math.pi / 2)
+        held = np.array([min(pos[0], self.max_place_x), pos[1], 0.12])
+        yield from move_to(env, held, speed=0.08)
+        yield from move_to(env, held, upright, rot_speed=1.0)
+        yield from move_to(env, (held[0], held[1], self.height / 2 + 0.006), speed=0.08)
+        yield from move_to(env, (held[0], held[1], self.height / 2 - 0.01), speed=0.02,
+                           until=contact_with(env, can, env.table))
+        yield from release(env, calls=4)
+        approach = np.array(p.getMatrixFromQuaternion(upright)).reshape(3, 3)[:, 2]
+        back, _ = env.fk(env.last_action[:7])
+        yield from move_to(env, back - 0.06 * approach + (0.0, 0.0, 0.02), speed=0.08)
+        yield from hold(env, 10)
+
+
+@register
+class PutShelf(Task):
+    """Put a standing bottle into a shelf compartment placed at random.
+
+    The compartment (board top at z = 0.05, inner width 0.096, side walls and a
+    back wall 0.08 high) stands at x in [0.56, 0.62], y in [-0.12, 0.12]; the
+    bottle (radius 0.028, height 0.13, 0.2 kg) starts at x in [0.38, 0.45],
+    y in [-0.12, 0.12].
+
+    Success (predicate version 1), all at once, relative to the place target
+    (the compartment centre on the board):
+      - |dy| < 0.01 (lateral), |dx| < 0.02 (depth), |dz| < 0.01 (standing on the board),
+      - tilt under 15 degrees,
+      - no finger touches the bottle and it moves slower than 2 cm/s.
+    """
+    name = "put_shelf"
+    horizon = 250
+    predicate_text = "bottle within (x 0.02, y 0.01, z 0.01) of the compartment centre on the board, tilt < 15 deg, released, < 2 cm/s"
+    radius, height, mass = 0.028, 0.13, 0.2
+    board_z, depth, inner_half, wall_h = 0.05, 0.07, 0.048, 0.08
+    tol, max_tilt, max_speed = np.array([0.02, 0.01, 0.01]), 15.0, 0.02
+
+    def build(self, env, rng):
+        xs, ys = rng.uniform(0.56, 0.62), rng.uniform(-0.12, 0.12)
+        start = (rng.uniform(0.38, 0.45), rng.uniform(-0.12, 0.12))
+        pink = (0.9, 0.45, 0.6, 1)
+        bz, d, w, h = self.board_z, self.depth, self.inner_half, self.wall_h
+        board = add_box(env, (xs, ys, bz / 2), (d, w + 0.01, bz / 2), pink)
+        for side in (-1, 1):
+            add_box(env, (xs, ys + side * (w + 0.005), bz + h / 2), (d, 0.005, h / 2), pink)
+        add_box(env, (xs + d + 0.005, ys, bz + h / 2), (0.005, w + 0.01, h / 2), pink)
+        bottle = add_cylinder(env, (*start, self.height / 2), self.radius, self.height, BOTTLE_RGBA, self.mass)
+        return dict(bottle=bottle, board=board, target=np.array([xs, ys, bz + self.height / 2]))
+
+    def success(self, env):
+        s = env.scene
+        pos, _ = env.body_pose(s["bottle"])
+        return bool(np.all(np.abs(pos - s["target"]) < self.tol)
+                    and tilt_deg(env, s["bottle"]) < self.max_tilt
+                    and not env.finger_contacts(s["bottle"])
+                    and env.body_speed(s["bottle"]) < self.max_speed)
+
+    def expert(self, env):
+        s = env.scene
+        b, (tx, ty, _) = s["bottle"], s["target"]
+        pos, _ = env.body_pose(b)
+        grasp_z = self.height - 0.035
+        down = top_down(math.pi / 2)                  # fingers close along x, away from the side walls
+        yield from move_to(env, (pos[0], pos[1], grasp_z + 0.08), down, width=PANDA_MAX_WIDTH)
+        yield from move_to(env, (pos[0], pos[1], grasp_z), speed=0.08)
+        yield from grasp(env, b)
+        carry_z = grasp_z + self.board_z + 0.015      # bottle base 15 mm above the board
+        yield from lift(env, carry_z - grasp_z)
+        front_x = tx - self.depth - self.radius - 0.02   # line up in front of the opening, then slide in
+        yield from move_to(env, (min(front_x, pos[0]), ty, carry_z), speed=0.12)
+        yield from move_to(env, (tx, ty, carry_z), speed=0.08)
+        yield from move_to(env, (tx, ty, grasp_z + self.board_z - 0.01), speed=0.02,
+                           until=contact_with(env, b, s["board"]))
+        yield from release(env, width=0.075, calls=4)
+        yield from lift(env, 0.08)
+        yield from hold(env, 10)
+
+
+
+def box_urdf_link(name: str, mass: float, boxes, rgba) -> str:
+    """URDF <link> made of boxes [(xyz centre, size)], same shapes for collision and visual."""
+    shapes = "".join(
+        f'<{kind}><origin xyz="{c[0]} {c[1]} {c[2]}"/><geometry><box size="{d[0]} {d[1]} {d[2]}"/></geometry>'
+        + (f'<material name="{name}_m"><color rgba="{" ".join(map(str, rgba))}"/></material>' if kind == "visual" else "")
+        + f'</{kind}>' for c, d in boxes for kind in ("visual", "collision"))
+    inertia = max(mass, 1e-6) * 1e-4
+    return (f'<link name="{name}"><inertial><mass value="{mass}"/>'
+            f'<inertia ixx="{inertia}" iyy="{inertia}" izz="{inertia}" ixy="0" ixz="0" iyz="0"/></inertial>{shapes}</link>')
+
+
+@register
+class PullOutKey(Task):
+    """Turn a key in its lock back to the slot's direction, then pull it 3 cm out.
+
+    The lock (a 5 cm cube) stands at x in [0.45, 0.55], y in [-0.10, 0.10]; the
+    key sits in it turned by 15-35 degrees either way. The key is an articulated
+    body: a revolute joint (turn) and a prismatic joint (pull) with detent
+    friction. The lock mechanism: the key slides out only while it is within
+    2 degrees of the slot direction; once out 3 mm the slot's channel stops it turning.
+
+    Success (predicate version 1), all at once:
+      - the key is pulled out at least 0.03 m (possible only after turning it to
+        within 2 degrees of the slot direction; the key stays upright on its joints),
+      - both fingers touch the key (the gripper still holds it).
+    """
+    name = "pull_out_key"
+    horizon = 250
+    predicate_text = "key pulled >= 3 cm (the lock releases only within 2 deg of the slot direction), both fingers on the key"
+    lock_top, bow_half = 0.05, (0.015, 0.003, 0.015)
+    unlock_deg, pull_goal, channel_depth = 2.0, 0.03, 0.003
+    turn_friction, pull_friction, locked_force = 0.15, 1.0, 500.0   # N m, N, N
+    TURN, PULL = 0, 1
+
+    def urdf(self) -> str:
+        t, (bx, by, bz) = self.lock_top, self.bow_half
+        lock = box_urdf_link("lock", 0.0, [((0, 0, t / 2), (0.05, 0.05, t)), ((0, 0, t + 0.001), (0.008, 0.03, 0.002))],
+                             (0.75, 0.6, 0.2, 1))
+        rotor = ('<link name="rotor"><inertial><mass value="0.01"/>'
+                 '<inertia ixx="1e-6" iyy="1e-6" izz="1e-6" ixy="0" ixz="0" iyz="0"/></inertial></link>')
+        key = box_urdf_link("key", 0.02, [((0, 0, -0.02), (0.016, 0.003, 0.04)), ((0, 0, 0.005 + bz), (2 * bx, 2 * by, 2 * bz))],
+                            (0.7, 0.7, 0.75, 1))
+        joints = (f'<joint name="turn" type="revolute"><parent link="lock"/><child link="rotor"/>'
+                  f'<origin xyz="0 0 {t}"/><axis xyz="0 0 1"/><limit lower="-1.2" upper="1.2" effort="10" velocity="5"/></joint>'
+                  '<joint name="pull" type="prismatic"><parent link="rotor"/><child link="key"/>'
+                  '<axis xyz="0 0 1"/><limit lower="0" upper="0.06" effort="100" velocity="1"/></joint>')
+        return cached_text_file(f'<robot name="key_lock">{lock}{rotor}{key}{joints}</robot>', "ovtf_key_lock", ".urdf")
+
+    def build(self, env, rng):
+        xy = (rng.uniform(0.45, 0.55), rng.uniform(-0.10, 0.10))
+        theta0 = rng.choice([-1.0, 1.0]) * math.radians(rng.uniform(15.0, 35.0))
+        lock = p.loadURDF(self.urdf(), (*xy, 0.0), useFixedBase=True, physicsClientId=env.client)
+        p.resetJointState(lock, self.TURN, theta0, physicsClientId=env.client)
+        p.changeDynamics(lock, 2, lateralFriction=1.0, physicsClientId=env.client)
+        return dict(lock=lock, xy=np.array(xy))
+
+    def key_state(self, env) -> tuple[float, float]:
+        """(turn angle rad, pulled-out distance m) of the key."""
+        lock = env.scene["lock"]
+        return (p.getJointState(lock, self.TURN, physicsClientId=env.client)[0],
+                p.getJointState(lock, self.PULL, physicsClientId=env.client)[0])
+
+    def on_physics_step(self, env):
+        """The lock: pulling is blocked unless the key is aligned; once out, the slot's channel stops turning."""
+        lock, c = env.scene["lock"], env.client
+        theta, out = self.key_state(env)
+        in_channel = out > self.channel_depth
+        p.setJointMotorControl2(lock, self.TURN, p.VELOCITY_CONTROL, targetVelocity=0.0,
+                                force=self.locked_force if in_channel else self.turn_friction, physicsClientId=c)
+        unlocked = in_channel or abs(math.degrees(theta)) < self.unlock_deg
+        pull_force = self.pull_friction if unlocked else self.locked_force
+        p.setJointMotorControl2(lock, self.PULL, p.VELOCITY_CONTROL, targetVelocity=0.0, force=pull_force,
+                                physicsClientId=c)
+
+    def success(self, env):
+        _, out = self.key_state(env)
+        return bool(out >= self.pull_goal and len(env.finger_contacts(env.scene["lock"], link=self.PULL)) == 2)
+
+    def expert(self, env):
+        lock, (x, y) = env.scene["lock"], env.scene["xy"]
+        theta, _ = self.key_state(env)
+        grasp_z = self.lock_top + 0.005 + 2 * self.bow_half[2] - 0.012
+        yield from move_to(env, (x, y, grasp_z + 0.08), top_down(theta), width=PANDA_MAX_WIDTH)
+        yield from move_to(env, (x, y, grasp_z), speed=0.08)
+        yield from grasp(env, lock, link=self.PULL)
+        # turn back, then correct from the key's measured angle (the grip is compliant, so one turn undershoots)
+        yaw = theta
+        for _ in range(4):
+            theta, _ = self.key_state(env)
+            if abs(math.degrees(theta)) < 0.3 * self.unlock_deg:
+                break
+            yaw -= theta
+            yield from move_to(env, (x, y, grasp_z), top_down(yaw), rot_speed=0.5)
+            yield from hold(env, 2)
+        yield from move_to(env, (x, y, grasp_z + 0.045), speed=0.03)
+        yield from hold(env, 5)
 
 
 # ----------------------------------------------------------------------------- episodes

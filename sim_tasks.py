@@ -121,10 +121,10 @@ class SimConfig:
         return tactile.TactileConfig(size=tuple(self.tactile))
 
     def to_dict(self) -> dict:
+        """JSON-ready, with the tactile config resolved (stored in every HDF5 file and manifest)."""
         d = dataclasses.asdict(self)
         d["image_size"] = list(self.image_size)
-        if self.tactile is not None and not isinstance(self.tactile, (tuple, list)):
-            d["tactile"] = dataclasses.asdict(self.tactile)
+        d["tactile"] = json.loads(json.dumps(dataclasses.asdict(self.tactile_config())))
         return d
 
     @classmethod
@@ -192,7 +192,7 @@ def make_env(task: str, sim: SimConfig | None = None) -> "Env":
 # ----------------------------------------------------------------------------- environment
 
 TABLE_TOP_Z = 0.0        # the table's top surface; the robot base stands on it
-HEAD_CAMERA = dict(eye=(0.95, 0.50, 0.75), target=(0.48, 0.0, 0.05), fov=45.0)
+HEAD_CAMERA = dict(eye=(0.90, 0.40, 0.55), target=(0.46, 0.0, 0.12), fov=40.0)
 WRIST_CAMERA = dict(offset=(0.06, 0.0, 0.0), look=0.20, fov=70.0)   # in the hand frame, looking along hand z
 
 
@@ -220,6 +220,7 @@ class Env:
         self.calls = 0
         self.last_action = np.zeros(8, np.float32)
         self.seed: int | None = None
+        self.num_world_bodies = 0
 
     # -- lifecycle
     def reset(self, seed: int, render: bool = True) -> dict:
@@ -235,6 +236,7 @@ class Env:
             p.resetJointState(self.robot, j, PANDA_MAX_WIDTH / 2, physicsClientId=c)
         self.seed = int(seed)
         self.scene = self.task.build(self, np.random.default_rng(self.seed))
+        self.num_world_bodies = p.getNumBodies(physicsClientId=c)
         self.tactile_sensors = ()
         self.calls = 0
         self.last_action = np.array(list(PANDA_HOME) + [PANDA_MAX_WIDTH], np.float32)
@@ -351,7 +353,7 @@ class Env:
     def state_vector(self) -> np.ndarray:
         """Every body's base pose and velocity plus all joint states: equal vectors mean equal worlds."""
         c, out = self.client, []
-        for i in range(p.getNumBodies(physicsClientId=c)):
+        for i in range(self.num_world_bodies):
             b = p.getBodyUniqueId(i, physicsClientId=c)
             pos, orn = p.getBasePositionAndOrientation(b, physicsClientId=c)
             lin, ang = p.getBaseVelocity(b, physicsClientId=c)
@@ -534,141 +536,21 @@ def contact_with(env: Env, body: int, other: int) -> Callable[[Env], bool]:
     return lambda e: e.touching(body, other)
 
 
-@register
-class LiftBottle(Task):
-    """Carry a standing bottle to a marked spot and stand it upright against a wall.
-
-    UniVTAC's Lift Bottle sets a bottle upright against a wall. Here the wall
-    (x of its face drawn from [0.57, 0.63]) and the target's lateral position
-    (y in [-0.10, 0.10]) are random, and so is the bottle's start
-    (x in [0.38, 0.46], y in [-0.12, 0.12]; radius 0.028, height 0.13, 0.2 kg).
-
-    Success (predicate version 1), all at once:
-      - the bottle's centre is within 5 mm (xy) of the target, i.e. touching the wall,
-      - its axis is within 8.1 degrees of vertical (axis . z > 0.99),
-      - its base is within 5 mm of the table,
-      - no finger touches it and it moves slower than 2 cm/s (it stands by itself).
-    """
-    name = "lift_bottle"
-    horizon = 250
-    predicate_text = "bottle centre within 5 mm (xy) of the wall target, axis.z > 0.99, on the table (5 mm), released, < 2 cm/s"
-    radius, height, mass = 0.028, 0.13, 0.2
-    xy_tol, z_tol, min_cos, max_speed = 0.005, 0.005, 0.99, 0.02
-
-    def build(self, env, rng):
-        face_x = rng.uniform(0.57, 0.63)
-        target = np.array([face_x - self.radius, rng.uniform(-0.10, 0.10)])
-        start = np.array([rng.uniform(0.38, 0.46), rng.uniform(-0.12, 0.12)])
-        wall = add_box(env, (face_x + 0.01, 0.0, 0.06), (0.01, 0.22, 0.06), (0.55, 0.55, 0.6, 1))
-        add_marker(env, (*target, 0.0005), self.radius, (0.9, 0.2, 0.2, 1))
-        bottle = add_cylinder(env, (*start, self.height / 2), self.radius, self.height, BOTTLE_RGBA, self.mass)
-        return dict(bottle=bottle, wall=wall, target=target)
-
-    def success(self, env):
-        s = env.scene
-        pos, _ = env.body_pose(s["bottle"])
-        return bool(np.linalg.norm(pos[:2] - s["target"]) < self.xy_tol
-                    and axis_z(env, s["bottle"])[2] > self.min_cos
-                    and abs(pos[2] - self.height / 2) < self.z_tol
-                    and not env.finger_contacts(s["bottle"])
-                    and env.body_speed(s["bottle"]) < self.max_speed)
-
-    def expert(self, env):
-        s = env.scene
-        b = s["bottle"]
-        pos, _ = env.body_pose(b)
-        grasp_z = self.height - 0.035                 # palm underside clears the top (SPEC section 4)
-        down = top_down(0.0)
-        yield from move_to(env, (pos[0], pos[1], grasp_z + 0.08), down, width=PANDA_MAX_WIDTH)
-        yield from move_to(env, (pos[0], pos[1], grasp_z), down, speed=0.08)
-        yield from grasp(env, b)
-        yield from lift(env, 0.03)
-        tx, ty = s["target"]
-        yield from move_to(env, (tx - 0.025, ty, grasp_z + 0.03), speed=0.12)
-        yield from move_to(env, (tx - 0.025, ty, grasp_z + 0.004), speed=0.05)
-        # slide toward the wall until the bottle touches it: contact, not geometry, ends the approach
-        yield from move_to(env, (tx + 0.01, ty, grasp_z + 0.004), speed=0.03, until=contact_with(env, b, s["wall"]))
-        yield from move_to(env, env.fk(env.last_action[:7])[0] - (0.0, 0.0, 0.006), speed=0.02,
-                           until=contact_with(env, b, env.table))
-        yield from release(env, width=PANDA_MAX_WIDTH, calls=4)
-        yield from lift(env, 0.08)
-        yield from hold(env, 20)
-
-
-
 def rotate_about(orn, axis, angle: float) -> np.ndarray:
     """Quaternion `orn` rotated by `angle` about the world `axis`."""
     r = p.getQuaternionFromAxisAngle(list(map(float, axis)), angle)
     return np.array(p.multiplyTransforms((0, 0, 0), r, (0, 0, 0), orn)[1])
 
 
-@register
-class LiftCan(Task):
-    """Stand a lying can upright (UniVTAC's Lift Can: diameters 4/5/6 cm at random).
-
-    The can (height 0.10, 0.12 kg, diameter drawn from {0.04, 0.05, 0.06}) lies on
-    its side at x in [0.42, 0.52], y in [-0.10, 0.10], its axis yawed by
-    [-30, 30] degrees. The expert grasps it across the middle, lifts, turns the
-    hand 90 degrees about the finger axis, sets it down until table contact and
-    lets go.
-
-    Success (predicate version 1), all at once:
-      - the can's axis is within 8.1 degrees of vertical (|axis . z| > 0.99),
-      - its lower end is within 5 mm of the table (it stands on the table),
-      - no finger touches it and it moves slower than 2 cm/s (it stands by itself).
-    """
-    name = "lift_can"
-    cameras = ("cam_high", "cam_wrist")
-    horizon = 250
-    predicate_text = "can axis |a.z| > 0.99, lower end within 5 mm of the table, released, < 2 cm/s"
-    height, mass = 0.10, 0.12
-    diameters = (0.04, 0.05, 0.06)
-    z_tol, min_cos, max_speed = 0.005, 0.99, 0.02
-    max_place_x = 0.45                                # IK reach of the horizontal hand at can height
-
-    def build(self, env, rng):
-        radius = float(rng.choice(self.diameters)) / 2
-        psi = rng.uniform(-math.pi / 6, math.pi / 6)
-        xy = (rng.uniform(0.42, 0.52), rng.uniform(-0.10, 0.10))
-        # rolling friction: a frictionless lying cylinder in pybullet drifts into a roll on its own
-        can = add_cylinder(env, (*xy, radius), radius, self.height, (0.85, 0.25, 0.2, 1), self.mass,
-                           orn=quat((0.0, math.pi / 2, psi)), rolling_friction=0.002)
-        return dict(can=can, radius=radius, psi=psi)
-
-    def success(self, env):
-        can = env.scene["can"]
-        pos, _ = env.body_pose(can)
-        a = axis_z(env, can)
-        return bool(abs(a[2]) > self.min_cos
-                    and abs(pos[2] - self.height / 2) < self.z_tol
-                    and not env.finger_contacts(can)
-                    and env.body_speed(can) < self.max_speed)
-
-    def expert(self, env):
-        s = env.scene
-        can, r, psi = s["can"], s["radius"], s["psi"]
-        pos, _ = env.body_pose(can)
-        grasp_z = max(r - 0.008, 0.012)               # fingertips 11 mm below the target stay off the table
-        down = top_down(psi)                          # fingers close across the can's axis
-        yield from move_to(env, (pos[0], pos[1], grasp_z + 0.10), down, width=PANDA_MAX_WIDTH)
-        yield from move_to(env, (pos[0], pos[1], grasp_z), speed=0.08)
-        yield from grasp(env, can)
-        yield from lift(env, 0.12 - grasp_z)
-        closing = np.array([-math.sin(psi), math.cos(psi), 0.0])
-        # hand horizontal, pointing back at the robot (the forward-pointing branch needs joint 6
-        # beyond its limit this low); the can's axis turns vertical
-        upright = rotate_about(down, closing, math.pi / 2)
-        held = np.array([min(pos[0], self.max_place_x), pos[1], 0.12])
-        yield from move_to(env, held, speed=0.08)
-        yield from move_to(env, held, upright, rot_speed=1.0)
-        yield from move_to(env, (held[0], held[1], self.height / 2 + 0.006), speed=0.08)
-        yield from move_to(env, (held[0], held[1], self.height / 2 - 0.01), speed=0.02,
-                           until=contact_with(env, can, env.table))
-        yield from release(env, calls=4)
-        approach = np.array(p.getMatrixFromQuaternion(upright)).reshape(3, 3)[:, 2]
-        back, _ = env.fk(env.last_action[:7])
-        yield from move_to(env, back - 0.06 * approach + (0.0, 0.0, 0.02), speed=0.08)
-        yield from hold(env, 10)
+def box_urdf_link(name: str, mass: float, boxes, rgba) -> str:
+    """URDF <link> made of boxes [(xyz centre, size)], same shapes for collision and visual."""
+    shapes = "".join(
+        f'<{kind}><origin xyz="{c[0]} {c[1]} {c[2]}"/><geometry><box size="{d[0]} {d[1]} {d[2]}"/></geometry>'
+        + (f'<material name="{name}_m"><color rgba="{" ".join(map(str, rgba))}"/></material>' if kind == "visual" else "")
+        + f'</{kind}>' for c, d in boxes for kind in ("visual", "collision"))
+    inertia = max(mass, 1e-6) * 1e-4
+    return (f'<link name="{name}"><inertial><mass value="{mass}"/>'
+            f'<inertia ixx="{inertia}" iyy="{inertia}" izz="{inertia}" ixy="0" ixz="0" iyz="0"/></inertial>{shapes}</link>')
 
 
 @register
@@ -733,17 +615,6 @@ class PutShelf(Task):
         yield from lift(env, 0.08)
         yield from hold(env, 10)
 
-
-
-def box_urdf_link(name: str, mass: float, boxes, rgba) -> str:
-    """URDF <link> made of boxes [(xyz centre, size)], same shapes for collision and visual."""
-    shapes = "".join(
-        f'<{kind}><origin xyz="{c[0]} {c[1]} {c[2]}"/><geometry><box size="{d[0]} {d[1]} {d[2]}"/></geometry>'
-        + (f'<material name="{name}_m"><color rgba="{" ".join(map(str, rgba))}"/></material>' if kind == "visual" else "")
-        + f'</{kind}>' for c, d in boxes for kind in ("visual", "collision"))
-    inertia = max(mass, 1e-6) * 1e-4
-    return (f'<link name="{name}"><inertial><mass value="{mass}"/>'
-            f'<inertia ixx="{inertia}" iyy="{inertia}" izz="{inertia}" ixy="0" ixz="0" iyz="0"/></inertial>{shapes}</link>')
 
 
 @register
@@ -833,6 +704,137 @@ class PullOutKey(Task):
         yield from hold(env, 5)
 
 
+
+@register
+class LiftBottle(Task):
+    """Carry a standing bottle to a marked spot and stand it upright against a wall.
+
+    UniVTAC's Lift Bottle sets a bottle upright against a wall. Here the wall
+    (x of its face drawn from [0.57, 0.63]) and the target's lateral position
+    (y in [-0.10, 0.10]) are random, and so is the bottle's start
+    (x in [0.38, 0.46], y in [-0.12, 0.12]; radius 0.028, height 0.13, 0.2 kg).
+
+    Success (predicate version 1), all at once:
+      - the bottle's centre is within 5 mm (xy) of the target, i.e. touching the wall,
+      - its axis is within 8.1 degrees of vertical (axis . z > 0.99),
+      - its base is within 5 mm of the table,
+      - no finger touches it and it moves slower than 2 cm/s (it stands by itself).
+    """
+    name = "lift_bottle"
+    horizon = 250
+    predicate_text = "bottle centre within 5 mm (xy) of the wall target, axis.z > 0.99, on the table (5 mm), released, < 2 cm/s"
+    radius, height, mass = 0.028, 0.13, 0.2
+    xy_tol, z_tol, min_cos, max_speed = 0.005, 0.005, 0.99, 0.02
+
+    def build(self, env, rng):
+        face_x = rng.uniform(0.57, 0.63)
+        target = np.array([face_x - self.radius, rng.uniform(-0.10, 0.10)])
+        start = np.array([rng.uniform(0.38, 0.46), rng.uniform(-0.12, 0.12)])
+        wall = add_box(env, (face_x + 0.01, 0.0, 0.06), (0.01, 0.22, 0.06), (0.55, 0.55, 0.6, 1))
+        add_marker(env, (*target, 0.0005), self.radius, (0.9, 0.2, 0.2, 1))
+        bottle = add_cylinder(env, (*start, self.height / 2), self.radius, self.height, BOTTLE_RGBA, self.mass)
+        return dict(bottle=bottle, wall=wall, target=target)
+
+    def success(self, env):
+        s = env.scene
+        pos, _ = env.body_pose(s["bottle"])
+        return bool(np.linalg.norm(pos[:2] - s["target"]) < self.xy_tol
+                    and axis_z(env, s["bottle"])[2] > self.min_cos
+                    and abs(pos[2] - self.height / 2) < self.z_tol
+                    and not env.finger_contacts(s["bottle"])
+                    and env.body_speed(s["bottle"]) < self.max_speed)
+
+    def expert(self, env):
+        s = env.scene
+        b = s["bottle"]
+        pos, _ = env.body_pose(b)
+        grasp_z = self.height - 0.035                 # palm underside clears the top (SPEC section 4)
+        down = top_down(0.0)
+        yield from move_to(env, (pos[0], pos[1], grasp_z + 0.08), down, width=PANDA_MAX_WIDTH)
+        yield from move_to(env, (pos[0], pos[1], grasp_z), down, speed=0.08)
+        yield from grasp(env, b)
+        yield from lift(env, 0.03)
+        tx, ty = s["target"]
+        yield from move_to(env, (tx - 0.025, ty, grasp_z + 0.03), speed=0.12)
+        yield from move_to(env, (tx - 0.025, ty, grasp_z + 0.004), speed=0.05)
+        # slide toward the wall until the bottle touches it: contact, not geometry, ends the approach
+        yield from move_to(env, (tx + 0.01, ty, grasp_z + 0.004), speed=0.03, until=contact_with(env, b, s["wall"]))
+        yield from move_to(env, env.fk(env.last_action[:7])[0] - (0.0, 0.0, 0.006), speed=0.02,
+                           until=contact_with(env, b, env.table))
+        yield from release(env, width=PANDA_MAX_WIDTH, calls=4)
+        yield from lift(env, 0.08)
+        yield from hold(env, 20)
+
+
+
+@register
+class LiftCan(Task):
+    """Stand a lying can upright (UniVTAC's Lift Can: diameters 4/5/6 cm at random).
+
+    The can (height 0.10, 0.12 kg, diameter drawn from {0.04, 0.05, 0.06}) lies on
+    its side at x in [0.42, 0.52], y in [-0.10, 0.10], its axis yawed by
+    [-30, 30] degrees. The expert grasps it across the middle, lifts, turns the
+    hand 90 degrees about the finger axis, sets it down until table contact and
+    lets go.
+
+    Success (predicate version 1), all at once:
+      - the can's axis is within 8.1 degrees of vertical (|axis . z| > 0.99),
+      - its lower end is within 5 mm of the table (it stands on the table),
+      - no finger touches it and it moves slower than 2 cm/s (it stands by itself).
+    """
+    name = "lift_can"
+    cameras = ("cam_high", "cam_wrist")
+    horizon = 250
+    predicate_text = "can axis |a.z| > 0.99, lower end within 5 mm of the table, released, < 2 cm/s"
+    height, mass = 0.10, 0.12
+    diameters = (0.04, 0.05, 0.06)
+    z_tol, min_cos, max_speed = 0.005, 0.99, 0.02
+    max_place_x = 0.45                                # IK reach of the horizontal hand at can height
+
+    def build(self, env, rng):
+        radius = float(rng.choice(self.diameters)) / 2
+        psi = rng.uniform(-math.pi / 6, math.pi / 6)
+        xy = (rng.uniform(0.42, 0.52), rng.uniform(-0.10, 0.10))
+        # rolling friction: a frictionless lying cylinder in pybullet drifts into a roll on its own
+        can = add_cylinder(env, (*xy, radius), radius, self.height, (0.85, 0.25, 0.2, 1), self.mass,
+                           orn=quat((0.0, math.pi / 2, psi)), rolling_friction=0.002)
+        return dict(can=can, radius=radius, psi=psi)
+
+    def success(self, env):
+        can = env.scene["can"]
+        pos, _ = env.body_pose(can)
+        a = axis_z(env, can)
+        return bool(abs(a[2]) > self.min_cos
+                    and abs(pos[2] - self.height / 2) < self.z_tol
+                    and not env.finger_contacts(can)
+                    and env.body_speed(can) < self.max_speed)
+
+    def expert(self, env):
+        s = env.scene
+        can, r, psi = s["can"], s["radius"], s["psi"]
+        pos, _ = env.body_pose(can)
+        grasp_z = max(r - 0.008, 0.012)               # fingertips 11 mm below the target stay off the table
+        down = top_down(psi)                          # fingers close across the can's axis
+        yield from move_to(env, (pos[0], pos[1], grasp_z + 0.10), down, width=PANDA_MAX_WIDTH)
+        yield from move_to(env, (pos[0], pos[1], grasp_z), speed=0.08)
+        yield from grasp(env, can)
+        yield from lift(env, 0.12 - grasp_z)
+        closing = np.array([-math.sin(psi), math.cos(psi), 0.0])
+        # hand horizontal, pointing back at the robot (the forward-pointing branch needs joint 6
+        # beyond its limit this low); the can's axis turns vertical
+        upright = rotate_about(down, closing, math.pi / 2)
+        held = np.array([min(pos[0], self.max_place_x), pos[1], 0.12])
+        yield from move_to(env, held, speed=0.08)
+        yield from move_to(env, held, upright, rot_speed=1.0)
+        yield from move_to(env, (held[0], held[1], self.height / 2 + 0.006), speed=0.08)
+        yield from move_to(env, (held[0], held[1], self.height / 2 - 0.01), speed=0.02,
+                           until=contact_with(env, can, env.table))
+        yield from release(env, calls=4)
+        approach = np.array(p.getMatrixFromQuaternion(upright)).reshape(3, 3)[:, 2]
+        back, _ = env.fk(env.last_action[:7])
+        yield from move_to(env, back - 0.06 * approach + (0.0, 0.0, 0.02), speed=0.08)
+        yield from hold(env, 10)
+
 # ----------------------------------------------------------------------------- episodes
 
 @dataclass
@@ -880,3 +882,287 @@ def run_expert(env: Env, seed: int, render: bool = True, policy: Iterator[np.nda
 def replay(env: Env, seed: int, action_calls: np.ndarray) -> Episode:
     """Run recorded per-call actions from the same reset (verification, render off)."""
     return run_expert(env, seed, render=False, policy=iter(np.asarray(action_calls, np.float32)))
+
+
+# ----------------------------------------------------------------------------- HDF5 episodes
+
+def episode_seed(episode: int, attempt: int) -> int:
+    """Reset seed of an attempt: the episode index first, then fixed offsets (deterministic retries)."""
+    return int(episode) + 1_000_000 * int(attempt)
+
+
+def atomic_write(path: str, write: Callable[[str], None]) -> None:
+    """write(tmp) into a temp file beside `path`, then rename: readers never see half a file."""
+    folder = os.path.dirname(os.path.abspath(path))
+    os.makedirs(folder, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=folder, prefix=os.path.basename(path) + ".", suffix=".tmp")
+    os.close(fd)
+    try:
+        write(tmp)
+        os.chmod(tmp, 0o644)                      # mkstemp makes 0600; demos are meant to be shared
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+
+
+def file_sha256(path: str) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def write_episode(path: str, ep: Episode, episode: int, sim: SimConfig, task: Task) -> None:
+    """The ACT/UniVTAC layout of SPEC section 5 plus the attributes the oracle and audits check."""
+    import h5py
+
+    def write(tmp: str) -> None:
+        with h5py.File(tmp, "w", track_order=True) as f:
+            obs = f.create_group("observations")
+            obs.create_dataset("qpos", data=ep.qpos, track_times=False)
+            images = obs.create_group("images")
+            for name, frames in ep.images.items():
+                images.create_dataset(name, data=frames, chunks=(1, *frames.shape[1:]), compression="gzip",
+                                      compression_opts=4, track_times=False)
+            f.create_dataset("action", data=ep.action, track_times=False)
+            f.create_dataset("action_calls", data=ep.action_calls, track_times=False)
+            attrs = dict(task=task.name, episode=int(episode), seed=ep.seed, success=bool(ep.success),
+                         predicate_version=task.predicate_version, physics_hz=sim.physics_hz,
+                         control_hz=sim.control_hz, frame_every=sim.frame_every, cameras=json.dumps(list(task.cameras)),
+                         sim_config=json.dumps(sim.to_dict()), num_calls=len(ep.action_calls))
+            for k, v in attrs.items():
+                f.attrs[k] = v
+    atomic_write(path, write)
+
+
+def load_episode(path: str) -> dict:
+    """Read an episode file back (tests, replay checks); one-line errors for missing or truncated files."""
+    import h5py
+    if not os.path.isfile(path):
+        raise FileNotFoundError(f"{path}: no such episode file; record it with `python sim_tasks.py --task TASK --episodes E`")
+    try:
+        with h5py.File(path, "r") as f:
+            out = {"qpos": f["observations/qpos"][()], "action": f["action"][()], "action_calls": f["action_calls"][()],
+                   "images": {k: v[()] for k, v in f["observations/images"].items()}, "attrs": dict(f.attrs)}
+    except (OSError, KeyError) as err:
+        raise ValueError(f"{path}: unreadable or truncated episode HDF5 ({str(err).splitlines()[0]}); "
+                         "delete it and rerun the recorder") from None
+    return out
+
+
+# ----------------------------------------------------------------------------- recorder
+
+_WORKER_ENVS: dict[str, Env] = {}
+
+
+def verify(task: str, sim: SimConfig, ep: Episode) -> bool:
+    """Replay the recorded per-call actions from the same reset in a fresh simulation.
+
+    Kept only if it succeeds again and ends in the bitwise-same world state
+    (pybullet is deterministic after a rebuild, SPEC section 4).
+    """
+    with make_env(task, sim) as fresh:
+        again = replay(fresh, ep.seed, ep.action_calls)
+    return bool(again.success and np.array_equal(again.final_state, ep.final_state))
+
+
+def record_episode(task: str, episode: int, out_dir: str, sim: SimConfig, max_attempts: int = 5) -> dict:
+    """Record one verified demo (retrying from deterministic new seeds); returns its manifest row + stats."""
+    env = _WORKER_ENVS.get(task)
+    if env is None:
+        env = _WORKER_ENVS[task] = make_env(task, sim)
+    t0 = time.perf_counter()
+    row: dict = {"seed": None, "attempts": 0, "success": False, "verified": False}
+    first_try = False
+    for attempt in range(max_attempts):
+        ep = run_expert(env, episode_seed(episode, attempt), render=True)
+        row["attempts"] = attempt + 1
+        if ep.success and verify(task, sim, ep):
+            first_try = attempt == 0
+            path = os.path.join(out_dir, task, f"episode_{episode}.hdf5")
+            write_episode(path, ep, episode, sim, env.task)
+            row.update(seed=ep.seed, frames=len(ep.qpos), calls=len(ep.action_calls), success=True, verified=True,
+                       sha256=file_sha256(path), file=os.path.basename(path))
+            break
+    return {"episode": episode, "row": row, "first_try": first_try, "seconds": time.perf_counter() - t0}
+
+
+def _record_job(args):
+    return record_episode(*args)
+
+
+def manifest_file(out_dir: str, task: str) -> str:
+    return os.path.join(out_dir, task, "manifest.json")
+
+
+def read_manifest(out_dir: str, task: str, sim: SimConfig) -> dict:
+    """The task's manifest (new if none); refuses one recorded with another configuration."""
+    path = manifest_file(out_dir, task)
+    fresh = {"task": task, "predicate_version": get_task(task).predicate_version, "sim_config": sim.to_dict(),
+             "episodes": {}}
+    if not os.path.exists(path):
+        return fresh
+    try:
+        with open(path) as f:
+            m = json.load(f)
+    except (OSError, json.JSONDecodeError) as err:
+        raise ValueError(f"{path}: unreadable manifest ({err}); delete it (and its episodes) and rerun") from None
+    for key in ("task", "predicate_version", "sim_config"):
+        if m.get(key) != fresh[key]:
+            raise ValueError(f"{path}: recorded with {key}={m.get(key)!r}, this run has {fresh[key]!r}; "
+                             "use another --out or delete that folder")
+    return m
+
+
+def write_manifest(out_dir: str, manifest: dict) -> None:
+    def write(tmp):
+        with open(tmp, "w") as f:
+            json.dump(manifest, f, indent=1, sort_keys=True)
+    atomic_write(manifest_file(out_dir, manifest["task"]), write)
+
+
+def is_finished(out_dir: str, task: str, row: dict | None) -> bool:
+    if not row or not (row.get("success") and row.get("verified")):
+        return False
+    path = os.path.join(out_dir, task, row.get("file", ""))
+    return os.path.isfile(path) and file_sha256(path) == row.get("sha256")
+
+
+def record(task: str, episodes: list[int], out_dir: str, sim: SimConfig, workers: int = 2) -> dict:
+    """Record (or resume) demos of one task with a process pool; shows the running expert success rate."""
+    import multiprocessing as mp
+    from tqdm import tqdm
+    manifest = read_manifest(out_dir, task, sim)
+    todo = [e for e in episodes if not is_finished(out_dir, task, manifest["episodes"].get(str(e)))]
+    stats = {"task": task, "done": len(episodes) - len(todo), "recorded": 0, "first_try": 0, "failed": [],
+             "seconds": [], "calls": []}
+    bar = tqdm(total=len(episodes), initial=stats["done"], desc=task, unit="ep", dynamic_ncols=True)
+    jobs = [(task, e, out_dir, sim) for e in todo]
+    ctx = mp.get_context("spawn")
+    pool = ctx.Pool(workers) if workers > 1 and len(jobs) > 1 else None
+    try:
+        results = pool.imap_unordered(_record_job, jobs) if pool else map(_record_job, jobs)
+        for res in results:
+            manifest["episodes"][str(res["episode"])] = res["row"]
+            write_manifest(out_dir, manifest)
+            stats["recorded"] += 1
+            stats["first_try"] += int(res["first_try"])
+            stats["seconds"].append(res["seconds"])
+            if res["row"]["success"]:
+                stats["calls"].append(res["row"]["calls"])
+            else:
+                stats["failed"].append(res["episode"])
+            bar.set_postfix_str(f"expert 1st-try {stats['first_try']}/{stats['recorded']} "
+                                f"({100 * stats['first_try'] / stats['recorded']:.0f}%), failed {len(stats['failed'])}")
+            bar.update(1)
+    finally:
+        bar.close()
+        if pool:
+            pool.close()
+            pool.join()
+    return stats
+
+
+# ----------------------------------------------------------------------------- command line
+
+def parse_episodes(text: str) -> list[int]:
+    """'0-99', '7' or '0-9,20-29' -> sorted episode indices."""
+    out: set[int] = set()
+    try:
+        for part in text.split(","):
+            lo, _, hi = part.partition("-")
+            out.update(range(int(lo), int(hi or lo) + 1))
+    except ValueError:
+        raise ValueError(f"--episodes {text!r}: expected e.g. 0-99, 7 or 0-9,20-29") from None
+    if not out or min(out) < 0:
+        raise ValueError(f"--episodes {text!r}: expected non-negative episode indices")
+    return sorted(out)
+
+
+def write_gif(task: str, episode: int, path: str, sim: SimConfig) -> Episode:
+    """Animated GIF of the expert: head camera beside the two tactile views, one frame per stored frame."""
+    from PIL import Image
+    with make_env(task, sim) as env:
+        ep = run_expert(env, episode_seed(episode, 0), render=True)
+    h = ep.images["cam_high"].shape[1]
+
+    def tile(t: int) -> Image.Image:
+        views = [Image.fromarray(ep.images["cam_high"][t])]
+        views += [Image.fromarray(ep.images[k][t]).resize((h * ep.images[k].shape[2] // ep.images[k].shape[1], h),
+                                                          Image.NEAREST) for k in ("tac_left", "tac_right")]
+        canvas = Image.new("RGB", (sum(v.width for v in views), h))
+        x = 0
+        for v in views:
+            canvas.paste(v, (x, 0))
+            x += v.width
+        return canvas.resize((canvas.width * 3, h * 3), Image.NEAREST)
+
+    frames = [tile(t) for t in range(len(ep.qpos))]
+    ms = int(1000 * sim.frame_every / sim.control_hz)
+    atomic_write(path, lambda tmp: frames[0].save(tmp, format="GIF", save_all=True, append_images=frames[1:],
+                                                  duration=ms, loop=0))
+    return ep
+
+
+def sim_from_args(args) -> SimConfig:
+    if args.preset:
+        import train
+        if args.preset not in train.PRESETS:
+            raise ValueError(f"--preset {args.preset!r}: valid presets are {', '.join(train.PRESETS)}")
+        pre = train.PRESETS[args.preset]
+        return SimConfig(image_size=tuple(pre.image_size), tactile=tuple(pre.tactile_size))
+    return SimConfig(image_size=tuple(args.image_size), tactile=tuple(args.tactile_size) if args.tactile_size else None)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description="Seven contact-rich pybullet tasks: list, record verified demos, GIFs.")
+    ap.add_argument("--list", action="store_true", help="print tasks with cameras, horizon and predicate")
+    ap.add_argument("--task", help="task name or 'all'")
+    ap.add_argument("--episodes", default="0-99", help="e.g. 0-99, 7, 0-9,20-29")
+    ap.add_argument("--out", default="data", help="output folder (data/<task>/episode_<e>.hdf5)")
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--gif", help="write an animated GIF of the expert for the first episode instead of recording")
+    ap.add_argument("--preset", help="take image sizes from train.py's preset (paper, cpu, smoke)")
+    ap.add_argument("--image-size", type=int, nargs=2, default=SimConfig.image_size, metavar=("H", "W"))
+    ap.add_argument("--tactile-size", type=int, nargs=2, default=None, metavar=("H", "W"))
+    args = ap.parse_args(argv)
+    try:
+        if args.list:
+            for t in TASKS.values():
+                print(f"{t.name:13s} cameras={','.join(t.cameras):18s} horizon={t.horizon:4d}  v{t.predicate_version}: "
+                      f"{t.predicate_text}")
+            return 0
+        if not args.task:
+            raise ValueError("--task is required (a task name or 'all'); see --list")
+        tasks = list(TASKS) if args.task == "all" else [get_task(args.task).name]
+        episodes = parse_episodes(args.episodes)
+        if args.workers < 1:
+            raise ValueError(f"--workers {args.workers}: need at least 1")
+        sim = sim_from_args(args)
+        print(f"SimConfig: {json.dumps(sim.to_dict())}")
+        if args.gif:
+            ep = write_gif(tasks[0], episodes[0], args.gif, sim)
+            print(f"{args.gif}: {tasks[0]} episode {episodes[0]}, {len(ep.qpos)} frames, success={ep.success}")
+            return 0
+        t0 = time.perf_counter()
+        for task in tasks:
+            st = record(task, episodes, args.out, sim, args.workers)
+            n = st["recorded"]
+            if n:
+                print(f"{task}: recorded {n} (already done {st['done']}), expert first-try success "
+                      f"{st['first_try']}/{n} = {100 * st['first_try'] / n:.1f}%, mean calls "
+                      f"{np.mean(st['calls']) if st['calls'] else float('nan'):.1f}, "
+                      f"{np.mean(st['seconds']):.2f} s/episode per worker, failed: {st['failed'] or 'none'}")
+            else:
+                print(f"{task}: all {st['done']} episodes already recorded")
+        print(f"wall time {time.perf_counter() - t0:.1f} s")
+    except (ValueError, FileNotFoundError) as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -56,6 +56,16 @@ class TactileConfig:
     shear_max: float = 0.0015       # gel stick limit: beyond this in-plane travel the gel slips, markers stop
     spread: float = 0.008           # outward marker push per unit slope of the smoothed indentation, m
 
+    def __post_init__(self):
+        # JSON round trips (HDF5 sim_config attrs) give lists; tuples keep the config hashable for the table cache
+        for name in ("size", "pad_size", "blur_sigmas", "blur_weights", "light_azimuths", "marker_grid"):
+            object.__setattr__(self, name, tuple(getattr(self, name)))
+        object.__setattr__(self, "light_colors", tuple(tuple(c) for c in self.light_colors))
+        if len(self.size) != 2 or min(self.size) < 4:
+            raise ValueError(f"TactileConfig.size {self.size} must be (H, W) with both >= 4 pixels")
+        if not 0 < self.depth_range < self.cam_distance:
+            raise ValueError(f"TactileConfig.depth_range {self.depth_range} must be in (0, cam_distance={self.cam_distance})")
+
 
 # ----------------------------------------------------------------------------------------------------------------
 # Pure numpy synthesis: height map (+ in-plane slide) -> RGB with markers

@@ -33,7 +33,7 @@ import argparse
 import math
 import os
 from collections import OrderedDict
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 import torch
 import torch.nn.functional as F
@@ -293,7 +293,7 @@ class ACTPolicy(nn.Module):
         self.state_proj = nn.Linear(cfg.state_dim, d)
         self.latent_out_proj = nn.Linear(cfg.latent_dim, d)     # z = 0 gives z0 = its bias (Eq. 11)
         self.latent_proprio_pos = nn.Embedding(2, d)             # learned positions of the latent and proprio tokens
-        self.tactile_pos = nn.Embedding(max(1, len(cfg.tactile)), d)
+        self.tactile_pos = nn.Embedding(len(cfg.tactile), d) if cfg.tactile else None   # one per sensor token
         self.encoder = TransformerEncoder(cfg.enc_layers, d, cfg.n_heads, cfg.dim_feedforward, cfg.dropout)
         self.decoder = TransformerDecoder(cfg.dec_layers, d, cfg.n_heads, cfg.dim_feedforward, cfg.dropout)
         self.query_embed = nn.Embedding(cfg.chunk_size, d)
@@ -324,7 +324,7 @@ class ACTPolicy(nn.Module):
         """
         if baseline.arm != "act":
             raise ValueError(f"from_baseline needs an 'act' policy, got arm {baseline.arm!r}")
-        policy = cls(replace(baseline.cfg, camera_weights=None, tactile_weights=None), arm, afm_cfg)
+        policy = cls(baseline.cfg, arm, afm_cfg)      # AFM-family arms never read the weights files
         shared = {k: v for k, v in baseline.state_dict().items() if not k.startswith("cvae.")}
         missing, unexpected = policy.load_state_dict(shared, strict=False)
         assert not unexpected and all(k.startswith("future.") for k in missing), (missing, unexpected)
@@ -343,7 +343,7 @@ class ACTPolicy(nn.Module):
             pos.append(sine_pos_2d(f.shape[-2], f.shape[-1], f.shape[1], f.device))
         if self.current_tacs:
             tokens.append(torch.stack([enc(images[n]) for n, enc in self.current_tacs.items()], dim=1))  # (B, T, D)
-            pos.append(self.tactile_pos.weight[:len(self.current_tacs)])
+            pos.append(self.tactile_pos.weight)
         return self.state_proj(qpos), torch.cat(tokens, dim=1), torch.cat(pos, dim=0)
 
     def memory(self, qpos: Tensor, images: dict[str, Tensor], latent: Tensor,
@@ -386,6 +386,11 @@ class ACTPolicy(nn.Module):
         missing = [n for n in self.cfg.streams + ("phase", "mask") if n not in future]
         if missing:
             raise ValueError(f"future is missing {missing}; it needs {list(self.cfg.streams)} + 'phase', 'mask'")
+        B_N = tuple(future["mask"].shape)
+        if future["mask"].dtype != torch.bool or tuple(future["phase"].shape) != B_N or any(
+                tuple(future[n].shape[:2]) != B_N or future[n].ndim != 5 for n in self.cfg.streams):
+            raise ValueError(f"future streams must be (B, N, 3, H, W) with 'phase' (B, N) float and 'mask' (B, N) "
+                             f"bool; got mask {future['mask'].dtype} {B_N}")
         return self.future(future)
 
     def _check(self, qpos: Tensor, images: dict[str, Tensor]) -> None:

@@ -96,7 +96,7 @@ def test_architecture_matches_act(baseline):
     assert q.shape == (2, cfg.hidden_dim)
     assert current.shape == (2, 2 * 2 + 2, cfg.hidden_dim)       # 64x64 -> 2x2 camera tokens + 2 tactile tokens
     assert torch.equal(pos[:4], sine_pos_2d(2, 2, cfg.hidden_dim))
-    assert torch.equal(pos[4:], baseline.tactile_pos.weight[:2])
+    assert torch.equal(pos[4:], baseline.tactile_pos.weight)
     assert baseline(b["qpos"], b["images"])["a_hat"].shape == (2, cfg.chunk_size, cfg.action_dim)
 
 

@@ -95,6 +95,8 @@ def test_bad_arm_route_and_future_inputs_are_refused(baseline, family):
     fut = make_future(cfg)
     with pytest.raises(ValueError, match="missing \\['tac_left'\\]"):
         afm(b["qpos"], b["images"], future={k: v for k, v in fut.items() if k != "tac_left"})
+    with pytest.raises(ValueError, match="'mask' \\(B, N\\) bool"):
+        afm(b["qpos"], b["images"], future={**fut, "mask": fut["mask"].float()})
 
 
 # ---------------------------------------------------------------------------- Eq. 4

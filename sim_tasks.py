@@ -164,6 +164,7 @@ class Task:
     horizon: int = 300                    # policy calls
     predicate_version: str = "1"
     predicate_text: str = ""              # one line for --list and the README table
+    grasp_offset: tuple[float, float] = (0.0, 0.0)   # expert's grasp error (hand x, finger axis), m; tests perturb it
 
     def build(self, env: "Env", rng: np.random.Generator) -> dict:
         raise NotImplementedError
@@ -448,6 +449,13 @@ def top_down(yaw: float = 0.0) -> np.ndarray:
     return quat((math.pi, 0.0, yaw))
 
 
+def grasp_xy(xy, yaw: float, offset=(0.0, 0.0)) -> np.ndarray:
+    """Where a top_down(yaw) hand aims: xy moved by offset = (along the hand x axis, along the finger axis)."""
+    along, across = offset
+    return np.asarray(xy[:2], float) + along * np.array([math.cos(yaw), math.sin(yaw)]) \
+        + across * np.array([math.sin(yaw), -math.cos(yaw)])
+
+
 # ----------------------------------------------------------------------------- expert primitives
 # Each primitive is a generator: it yields one (8,) action per policy call and
 # reads the simulator between calls (contact-aware experts). Compose them with
@@ -601,8 +609,9 @@ class PutShelf(Task):
         pos, _ = env.body_pose(b)
         grasp_z = self.height - 0.035
         down = top_down(math.pi / 2)                  # fingers close along x, away from the side walls
-        yield from move_to(env, (pos[0], pos[1], grasp_z + 0.08), down, width=PANDA_MAX_WIDTH)
-        yield from move_to(env, (pos[0], pos[1], grasp_z), speed=0.08)
+        gx, gy = grasp_xy(pos, math.pi / 2, self.grasp_offset)
+        yield from move_to(env, (gx, gy, grasp_z + 0.08), down, width=PANDA_MAX_WIDTH)
+        yield from move_to(env, (gx, gy, grasp_z), speed=0.08)
         yield from grasp(env, b)
         carry_z = grasp_z + self.board_z + 0.015      # bottle base 15 mm above the board
         yield from lift(env, carry_z - grasp_z)
@@ -685,8 +694,9 @@ class PullOutKey(Task):
         return bool(out >= self.pull_goal and len(env.finger_contacts(env.scene["lock"], link=self.PULL)) == 2)
 
     def expert(self, env):
-        lock, (x, y) = env.scene["lock"], env.scene["xy"]
+        lock = env.scene["lock"]
         theta, _ = self.key_state(env)
+        x, y = grasp_xy(env.scene["xy"], theta, self.grasp_offset)
         grasp_z = self.lock_top + 0.005 + 2 * self.bow_half[2] - 0.012
         yield from move_to(env, (x, y, grasp_z + 0.08), top_down(theta), width=PANDA_MAX_WIDTH)
         yield from move_to(env, (x, y, grasp_z), speed=0.08)
@@ -750,8 +760,9 @@ class LiftBottle(Task):
         pos, _ = env.body_pose(b)
         grasp_z = self.height - 0.035                 # palm underside clears the top (SPEC section 4)
         down = top_down(0.0)
-        yield from move_to(env, (pos[0], pos[1], grasp_z + 0.08), down, width=PANDA_MAX_WIDTH)
-        yield from move_to(env, (pos[0], pos[1], grasp_z), down, speed=0.08)
+        gx, gy = grasp_xy(pos, 0.0, self.grasp_offset)
+        yield from move_to(env, (gx, gy, grasp_z + 0.08), down, width=PANDA_MAX_WIDTH)
+        yield from move_to(env, (gx, gy, grasp_z), down, speed=0.08)
         yield from grasp(env, b)
         yield from lift(env, 0.03)
         tx, ty = s["target"]
@@ -815,15 +826,16 @@ class LiftCan(Task):
         pos, _ = env.body_pose(can)
         grasp_z = max(r - 0.008, 0.012)               # fingertips 11 mm below the target stay off the table
         down = top_down(psi)                          # fingers close across the can's axis
-        yield from move_to(env, (pos[0], pos[1], grasp_z + 0.10), down, width=PANDA_MAX_WIDTH)
-        yield from move_to(env, (pos[0], pos[1], grasp_z), speed=0.08)
+        gx, gy = grasp_xy(pos, psi, self.grasp_offset)
+        yield from move_to(env, (gx, gy, grasp_z + 0.10), down, width=PANDA_MAX_WIDTH)
+        yield from move_to(env, (gx, gy, grasp_z), speed=0.08)
         yield from grasp(env, can)
         yield from lift(env, 0.12 - grasp_z)
         closing = np.array([-math.sin(psi), math.cos(psi), 0.0])
         # hand horizontal, pointing back at the robot (the forward-pointing branch needs joint 6
         # beyond its limit this low); the can's axis turns vertical
         upright = rotate_about(down, closing, math.pi / 2)
-        held = np.array([min(pos[0], self.max_place_x), pos[1], 0.12])
+        held = np.array([min(gx, self.max_place_x), gy, 0.12])
         yield from move_to(env, held, speed=0.08)
         yield from move_to(env, held, upright, rot_speed=1.0)
         yield from move_to(env, (held[0], held[1], self.height / 2 + 0.006), speed=0.08)

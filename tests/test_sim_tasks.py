@@ -1,0 +1,170 @@
+"""The task framework, the four pick/place/turn tasks, the recorder and replay verification.
+
+Real pybullet physics and rendering throughout; headless runs (render=False)
+where images are not what is being tested, to keep the suite fast.
+"""
+import copy
+import json
+import os
+import shutil
+
+import numpy as np
+import pytest
+
+import sim_tasks as st
+
+MY_TASKS = ("put_shelf", "pull_out_key", "lift_bottle", "lift_can")
+
+
+@pytest.fixture(scope="module")
+def envs():
+    made = {name: st.make_env(name) for name in MY_TASKS}
+    yield made
+    for env in made.values():
+        env.close()
+
+
+def hold_initial_joints(env):
+    """A policy that never moves: the home pose, gripper open."""
+    while True:
+        yield env.last_action.copy()
+
+
+def test_unknown_task_is_a_one_line_error():
+    with pytest.raises(ValueError) as err:
+        st.make_env("insert_banana")
+    msg = str(err.value)
+    assert "insert_banana" in msg and "put_shelf" in msg and "\n" not in msg
+
+
+@pytest.mark.parametrize("name", MY_TASKS)
+def test_task_builds_and_predicate_is_false_at_reset(envs, name):
+    env = envs[name]
+    obs = env.reset(0, render=False)
+    assert obs["qpos"].shape == (8,) and obs["qpos"].dtype == np.float32
+    assert not env.success()
+    assert env.cameras == (("cam_high", "cam_wrist") if name == "lift_can" else ("cam_high",))
+    assert 0 < env.horizon <= 300
+
+
+@pytest.mark.parametrize("name", MY_TASKS)
+def test_expert_succeeds_on_two_fixed_seeds(envs, name):
+    for seed in (0, 1):
+        ep = st.run_expert(envs[name], seed, render=False)
+        assert ep.success, f"{name} seed {seed}"
+        assert len(ep.action_calls) < envs[name].horizon              # early stop on success
+        assert len(ep.qpos) == -(-len(ep.action_calls) // 2)          # T = ceil(P / 2)
+        np.testing.assert_array_equal(ep.action, ep.action_calls[::2])
+
+
+@pytest.mark.parametrize("name", MY_TASKS)
+def test_holding_the_initial_joints_fails(envs, name):
+    env = envs[name]
+    ep = st.run_expert(env, 0, render=False, policy=hold_initial_joints(env))
+    assert not ep.success and len(ep.action_calls) == env.horizon
+
+
+def test_off_centre_grasp_fails_put_shelf():
+    """Put Shelf's 1 cm lateral tolerance: a grasp 15 mm off the bottle's axis lands outside it."""
+    task = copy.copy(st.TASKS["put_shelf"])
+    task.grasp_offset = (0.015, 0.0)
+    with st.Env(task, st.SimConfig()) as env:
+        for seed in (0, 1):
+            assert not st.run_expert(env, seed, render=False).success
+
+
+def test_same_seed_is_bitwise_reproducible_and_seeds_differ(envs):
+    env = envs["lift_can"]
+    env.reset(3, render=False)
+    first = env.state_vector()
+    ep_a = st.run_expert(env, 3, render=False)
+    env.reset(3, render=False)
+    np.testing.assert_array_equal(env.state_vector(), first)
+    ep_b = st.run_expert(env, 3, render=False)
+    np.testing.assert_array_equal(ep_a.action_calls, ep_b.action_calls)
+    np.testing.assert_array_equal(ep_a.final_state, ep_b.final_state)
+    env.reset(4, render=False)
+    assert not np.array_equal(env.state_vector(), first)
+
+
+def test_replay_verification_accepts_the_demo_and_rejects_a_changed_one(envs):
+    env = envs["pull_out_key"]
+    ep = st.run_expert(env, 1, render=False)
+    assert st.verify("pull_out_key", env.sim, ep)
+    tampered = copy.copy(ep)
+    tampered.action_calls = ep.action_calls.copy()
+    tampered.action_calls[:, 6] += 0.02                               # a slightly different wrist: other final state
+    assert not st.verify("pull_out_key", env.sim, tampered)
+
+
+def test_step_rejects_a_bad_action(envs):
+    env = envs["lift_bottle"]
+    env.reset(0, render=False)
+    with pytest.raises(ValueError, match="8 finite numbers"):
+        env.step(np.zeros(7))
+
+
+def test_rendered_observation_has_the_camera_contract():
+    with st.make_env("lift_can", st.SimConfig(image_size=(48, 64), tactile=(24, 24))) as env:
+        obs = env.reset(0, render=True)
+        assert set(obs["images"]) == {"cam_high", "cam_wrist", "tac_left", "tac_right"}
+        assert obs["images"]["cam_high"].shape == (48, 64, 3) and obs["images"]["cam_wrist"].dtype == np.uint8
+        assert obs["images"]["tac_left"].shape == (24, 24, 3)
+        assert obs["images"]["cam_high"].std() > 5                    # a real picture, not a blank frame
+
+
+def test_recorder_writes_the_layout_resumes_and_refuses_truncated_files(tmp_path):
+    out = str(tmp_path / "data")
+    sim = st.SimConfig()
+    stats = st.record("lift_bottle", [0], out, sim, workers=1)
+    assert stats["recorded"] == 1 and stats["first_try"] == 1
+    path = os.path.join(out, "lift_bottle", "episode_0.hdf5")
+    ep = st.load_episode(path)
+    T, P = len(ep["qpos"]), len(ep["action_calls"])
+    assert T == -(-P // 2) and ep["qpos"].shape == (T, 8) and ep["qpos"].dtype == np.float32
+    assert ep["action"].shape == (T, 8) and ep["action_calls"].dtype == np.float32
+    assert set(ep["images"]) == {"cam_high", "tac_left", "tac_right"}
+    for frames in ep["images"].values():
+        assert frames.dtype == np.uint8 and frames.ndim == 4 and frames.shape[0] == T and frames.shape[-1] == 3
+    a = ep["attrs"]
+    assert (a["task"], a["episode"], a["seed"], bool(a["success"])) == ("lift_bottle", 0, 0, True)
+    assert (a["physics_hz"], a["control_hz"], a["frame_every"], a["num_calls"]) == (240, 10, 2, P)
+    assert json.loads(a["cameras"]) == ["cam_high"] and json.loads(a["sim_config"]) == sim.to_dict()
+
+    with open(os.path.join(out, "lift_bottle", "manifest.json")) as f:
+        manifest = json.load(f)
+    row = manifest["episodes"]["0"]
+    assert row["seed"] == 0 and row["attempts"] == 1 and row["verified"] and row["frames"] == T
+    assert row["sha256"] == st.file_sha256(path) and row["calls"] == P
+    assert not [n for n in os.listdir(os.path.dirname(path)) if n.endswith(".tmp")]
+
+    again = st.record("lift_bottle", [0], out, sim, workers=1)       # finished episodes are skipped
+    assert again["done"] == 1 and again["recorded"] == 0
+
+    broken = str(tmp_path / "broken.hdf5")
+    shutil.copy(path, broken)
+    with open(broken, "r+b") as f:
+        f.truncate(os.path.getsize(broken) // 2)
+    with pytest.raises(ValueError) as err:
+        st.load_episode(broken)
+    assert "broken.hdf5" in str(err.value) and "\n" not in str(err.value)
+    with pytest.raises(FileNotFoundError):
+        st.load_episode(str(tmp_path / "missing.hdf5"))
+
+
+def test_manifest_of_another_configuration_is_refused(tmp_path):
+    out = str(tmp_path)
+    st.write_manifest(out, {"task": "lift_can", "predicate_version": "1",
+                            "sim_config": st.SimConfig(image_size=(32, 32)).to_dict(), "episodes": {}})
+    with pytest.raises(ValueError, match="sim_config"):
+        st.read_manifest(out, "lift_can", st.SimConfig())
+
+
+def test_cli_list_and_episode_parsing(capsys):
+    assert st.main(["--list"]) == 0
+    printed = capsys.readouterr().out
+    assert all(name in printed for name in MY_TASKS)
+    assert st.parse_episodes("0-2,7") == [0, 1, 2, 7]
+    with pytest.raises(ValueError, match="--episodes"):
+        st.parse_episodes("a-b")
+    assert st.main(["--task", "nope"]) == 2

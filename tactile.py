@@ -390,27 +390,34 @@ def _cylinder_mesh(radius: float, length: float, segments: int = 96) -> tuple[np
     return verts, faces
 
 
-def make_probe(client_id: int, shape: str, size: float, length: float = 0.04, mass: float = 0.0) -> int:
-    """A sphere (radius), cube (half extent) or cylinder (radius, axis z) with an exact collision shape.
+def smooth_visual(client_id: int, shape: str, size: float, length: float = 0.04,
+                  rgba=(0.8, 0.8, 0.8, 1.0)) -> int:
+    """Visual shape of a sphere (radius), cube (half extent) or cylinder (radius, length along z) for the gel.
 
-    Its visual is finely tessellated: pybullet's primitive sphere and cylinder visuals are ~10-16-gon
-    polyhedra, whose facets would print into the gel as flat patches.
+    pybullet's own sphere and cylinder visuals are coarse polyhedra (~10-16 sides), whose facets would
+    print into the gel as flat patches with creases; this one is finely tessellated. Scenes whose round
+    objects are touched should use it as the body's visual (physics keeps the exact primitive).
     """
     if shape == "box":
+        return p.createVisualShape(p.GEOM_BOX, halfExtents=[size] * 3, rgbaColor=rgba, physicsClientId=client_id)
+    if shape not in PROBE_SHAPES:
+        raise ValueError(f"probe shape {shape!r} unknown; use one of {PROBE_SHAPES}")
+    verts, faces = _icosphere(size, subdivisions=4) if shape == "sphere" else _cylinder_mesh(size, length)
+    return p.createVisualShape(p.GEOM_MESH, vertices=verts.tolist(), indices=faces.reshape(-1).tolist(),
+                               rgbaColor=rgba, physicsClientId=client_id)
+
+
+def make_probe(client_id: int, shape: str, size: float, length: float = 0.04, mass: float = 0.0) -> int:
+    """A body with an exact collision primitive (see smooth_visual for sizes) and a smooth visual."""
+    if shape == "box":
         col = p.createCollisionShape(p.GEOM_BOX, halfExtents=[size] * 3, physicsClientId=client_id)
-        vis = p.createVisualShape(p.GEOM_BOX, halfExtents=[size] * 3, physicsClientId=client_id)
-    elif shape in ("sphere", "cylinder"):
-        if shape == "sphere":
-            col = p.createCollisionShape(p.GEOM_SPHERE, radius=size, physicsClientId=client_id)
-            verts, faces = _icosphere(size, subdivisions=4)
-        else:
-            col = p.createCollisionShape(p.GEOM_CYLINDER, radius=size, height=length, physicsClientId=client_id)
-            verts, faces = _cylinder_mesh(size, length)
-        vis = p.createVisualShape(p.GEOM_MESH, vertices=verts.tolist(), indices=faces.reshape(-1).tolist(),
-                                  physicsClientId=client_id)
+    elif shape == "sphere":
+        col = p.createCollisionShape(p.GEOM_SPHERE, radius=size, physicsClientId=client_id)
+    elif shape == "cylinder":
+        col = p.createCollisionShape(p.GEOM_CYLINDER, radius=size, height=length, physicsClientId=client_id)
     else:
         raise ValueError(f"probe shape {shape!r} unknown; use one of {PROBE_SHAPES}")
-    return p.createMultiBody(mass, col, vis, physicsClientId=client_id)
+    return p.createMultiBody(mass, col, smooth_visual(client_id, shape, size, length), physicsClientId=client_id)
 
 
 def _quat_from_matrix(R: np.ndarray) -> list[float]:

@@ -174,7 +174,8 @@ def marker_positions(height: np.ndarray, slide: np.ndarray, cfg: TactileConfig) 
     norm = np.linalg.norm(travel, axis=1, keepdims=True)
     travel = travel * np.minimum(1.0, cfg.shear_max / np.maximum(norm, 1e-12))
     contact = t.blur_rows[-1] @ (height > 0).astype(np.float64) @ t.blur_cols[-1]
-    weight = np.clip(contact[i, j] / max(contact.max(), 1e-12), 0.0, 1.0) if contact.max() > 0 else np.zeros(len(m))
+    peak = contact.max()
+    weight = contact[i, j] / peak if peak > 0 else np.zeros(len(m))           # (M,) 1 at the contact's heart
     return m + spread + weight[:, None] * travel
 
 

@@ -1,0 +1,185 @@
+"""train.py: the protocol (param groups, schedule, clipping), checkpoints, resume, refusals and DDP."""
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+
+import act
+import train
+from conftest import write_demo_folder
+
+TASK = "put_shelf"
+SMOKE = train.PRESETS["smoke"]
+EPISODES = [0, 1]
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    """Demos + a baseline checkpoint shared by the tests of this module."""
+    root = tmp_path_factory.mktemp("train")
+    torch.set_num_threads(1)
+    data = write_demo_folder(root / "data", TASK, EPISODES, image_size=SMOKE.image_size,
+                             tactile_size=SMOKE.tactile_size)
+    runs = str(root / "runs")
+    base = train.train("act", TASK, SMOKE, data, runs, episodes=EPISODES, log=lambda *_: None)
+    return data, runs, base
+
+
+def test_baseline_checkpoint_carries_its_provenance(trained):
+    data, runs, base = trained
+    ckpt = train.load_checkpoint(base, "act", TASK, "smoke")
+    assert ckpt["step"] == SMOKE.act_steps
+    assert ckpt["data"]["train_episodes"] == EPISODES and len(ckpt["data"]["manifest_sha256"]) == 64
+    assert ckpt["code_version"] == train.code_version()
+    assert ckpt["act_config"]["hidden_dim"] == SMOKE.hidden and ckpt["preset_config"]["name"] == "smoke"
+    # normalisation comes from the training split only: recompute it from the files
+    demos, _ = train.load_demos(data, TASK, EPISODES, SMOKE)
+    np.testing.assert_allclose(ckpt["norm"]["action_mean"], train.norm_stats(demos)["action_mean"], rtol=1e-6)
+    assert "optimizer" not in ckpt        # final.pt is the model; resume.pt holds the optimiser
+
+
+def test_afm_family_trains_from_the_baseline_and_logs_diagnostics(trained):
+    data, runs, base = trained
+    final = train.train("afm", TASK, SMOKE, data, runs, episodes=EPISODES, log=lambda *_: None)
+    ckpt = train.load_checkpoint(final, "afm", TASK, "smoke")
+    base_ckpt = train.load_checkpoint(base, "act")
+    # the frozen current encoders are exactly the baseline's after training
+    for k, v in base_ckpt["model"].items():
+        if k.startswith(("current_cams.", "current_tacs.", "state_proj.")):
+            assert torch.equal(v, ckpt["model"][k]), k
+    lines = [json.loads(ln) for ln in open(os.path.join(os.path.dirname(final), "log.jsonl"))]
+    assert [ln["step"] for ln in lines] == [1, 2, 4]
+    last = lines[-1]
+    assert {"loss", "grad_norm", "lr", "slot_abs_cos", "attn_entropy/H", "gate/s1", "gate/temporal_L"} <= set(last)
+    assert lines[0]["lr"] == {"default": SMOKE.lr, "gates": SMOKE.gate_lr}
+
+
+def test_param_groups_schedule_and_clipping_follow_the_paper():
+    paper = train.PRESETS["paper"]
+    model = act.ACTPolicy.from_baseline(act.ACTPolicy(train.act_config(SMOKE, TASK), "act"), "afm",
+                                        train.afm_config(SMOKE, "afm"))
+    opt, sched = train.build_optimizer(model, paper, "afm", total=paper.afm_steps)
+    groups = {g["name"]: g for g in opt.param_groups}
+    assert (groups["default"]["lr"], groups["default"]["weight_decay"]) == (1e-5, 1e-4)
+    assert (groups["gates"]["lr"], groups["gates"]["weight_decay"]) == (1e-3, 0.0)
+    assert len(groups["gates"]["params"]) == 4                  # 12 slot gates (one tensor) + three g_m
+    frozen = {id(p) for m in model.frozen_modules() for p in m.parameters()}
+    assert frozen and not frozen & {id(p) for g in opt.param_groups for p in g["params"]}
+    lambdas = train.lr_lambdas(paper, "afm", opt.param_groups, total=2000)
+    for g, f in zip(opt.param_groups, lambdas):
+        assert f(0) == 1.0
+        assert g["lr"] * f(2000) == pytest.approx(1e-6)          # cosine to 1e-6 for both groups
+        assert g["lr"] * f(1000) == pytest.approx(1e-6 + (g["lr"] - 1e-6) / 2)
+    assert train.lr_lambdas(paper, "act", opt.param_groups, total=4000)[0](3999) == 1.0   # baseline: constant
+    for p in model.parameters():
+        p.grad = torch.full_like(p, 10.0) if p.requires_grad else None
+    before = train.optimizer_step(opt, sched, clip=1.0)
+    after = torch.norm(torch.stack([p.grad.norm() for g in opt.param_groups for p in g["params"]]))
+    assert before > 100 and after == pytest.approx(1.0, rel=1e-3)
+
+
+def test_resume_after_interruption_matches_an_uninterrupted_run(trained, tmp_path, monkeypatch):
+    data, runs, base = trained
+    for sub in ("full", "cut"):
+        os.makedirs(tmp_path / sub / "smoke" / TASK / "act")
+        os.link(base, tmp_path / sub / "smoke" / TASK / "act" / "final.pt")
+    quiet = dict(episodes=EPISODES, log=lambda *_: None)
+    full = train.train("ifm", TASK, SMOKE, data, str(tmp_path / "full"), **quiet)
+
+    real_save = train.atomic_save
+
+    def save_then_die(obj, path):
+        real_save(obj, path)
+        if obj.get("step") == 2 and path.endswith("resume.pt"):
+            raise KeyboardInterrupt
+    monkeypatch.setattr(train, "atomic_save", save_then_die)
+    with pytest.raises(KeyboardInterrupt):
+        train.train("ifm", TASK, SMOKE, data, str(tmp_path / "cut"), **quiet)
+    monkeypatch.setattr(train, "atomic_save", real_save)
+    resumed = train.train("ifm", TASK, SMOKE, data, str(tmp_path / "cut"), resume=True, **quiet)
+    a, b = torch.load(full, weights_only=False)["model"], torch.load(resumed, weights_only=False)["model"]
+    assert a.keys() == b.keys()
+    for k in a:
+        assert torch.equal(a[k], b[k]), k
+    steps = [json.loads(ln)["step"] for ln in open(tmp_path / "cut" / "smoke" / TASK / "ifm" / "log.jsonl")]
+    assert steps == sorted(set(steps)) and steps[-1] == SMOKE.afm_steps
+
+
+def test_refusals_name_the_file(trained, tmp_path):
+    data, runs, base = trained
+    with pytest.raises(ValueError, match="for arm 'act', not 'afm'"):
+        train.load_checkpoint(base, "afm")
+    with pytest.raises(ValueError, match="for task 'put_shelf', not 'lift_can'"):
+        train.load_checkpoint(base, "act", "lift_can")
+    with pytest.raises(FileNotFoundError, match="no checkpoint"):
+        train.load_checkpoint(str(tmp_path / "none.pt"))
+    (tmp_path / "bad.pt").write_bytes(b"not a checkpoint")
+    with pytest.raises(ValueError, match="unreadable checkpoint"):
+        train.load_checkpoint(str(tmp_path / "bad.pt"))
+    other = dataclasses.replace(SMOKE, image_size=(48, 48))
+    with pytest.raises(ValueError, match="recorded with"):
+        train.load_demos(data, TASK, EPISODES, other)
+    with pytest.raises(ValueError, match="episode 7 has no verified demo"):
+        train.load_demos(data, TASK, [7], SMOKE)
+    with pytest.raises(ValueError, match="--episodes"):
+        train.parse_episodes("0-x")
+    assert train.parse_episodes("0-2,5") == [0, 1, 2, 5]
+
+
+def test_batches_are_keyed_by_step_and_split_across_processes():
+    demos = [train.Demo(0, np.zeros((5, 8), np.float32), {}, np.zeros((10, 8), np.float32), 2),
+             train.Demo(1, np.zeros((7, 8), np.float32), {}, np.zeros((14, 8), np.float32), 2)]
+    a = train.step_items(demos, seed=3, step=11, count=16)
+    assert a == train.step_items(demos, seed=3, step=11, count=16)
+    assert a != train.step_items(demos, seed=3, step=12, count=16)
+    assert all(0 <= t < demos[i].T for i, t in a)
+    assert train.batch_layout(train.PRESETS["paper"], "afm", world=1) == (1, 16)
+    assert train.batch_layout(train.PRESETS["paper"], "afm", world=2) == (1, 8)
+    with pytest.raises(ValueError, match="cannot be split"):
+        train.batch_layout(train.PRESETS["paper"], "afm", world=3)
+
+
+def test_chunk_targets_start_at_the_frames_policy_call(trained):
+    data, _, _ = trained
+    demos, _ = train.load_demos(data, TASK, EPISODES, SMOKE)
+    stats = {k: np.zeros(8, np.float32) for k in ("qpos_mean", "action_mean")}
+    stats |= {k: np.ones(8, np.float32) for k in ("qpos_std", "action_std")}
+    d = demos[0]
+    t = d.T - 3
+    batch = train.make_batch(demos, [(0, t)], ("cam_high", "tac_left", "tac_right"), stats, chunk=10,
+                             ocfg=train.oracle.OracleConfig(n_future=4))
+    valid = 2 * d.T - 2 * t                                      # calls left after call 2t
+    np.testing.assert_array_equal(batch["actions"][0, :valid].numpy(), d.action_calls[2 * t:])
+    assert batch["is_pad"][0].tolist() == [False] * valid + [True] * (10 - valid)
+    assert batch["future"]["mask"][0].tolist() == [True, True, True, False]
+    assert batch["future"]["phase"][0, :3].tolist() == [0.0, 0.5, 1.0]
+
+
+def test_two_process_ddp_matches_one_process(trained, tmp_path):
+    """torchrun with 2 CPU processes (gloo): same optimizer steps, same effective batch, same weights."""
+    data, runs, base = trained
+    for sub in ("one", "two"):
+        os.makedirs(tmp_path / sub / "smoke" / TASK / "act")
+        os.link(base, tmp_path / sub / "smoke" / TASK / "act" / "final.pt")
+    common = ["--arm", "afm", "--task", TASK, "--preset", "smoke", "--data", data, "--episodes", "0-1"]
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    subprocess.run([sys.executable, "train.py", *common, "--runs", str(tmp_path / "one")], cwd=ROOT, env=env,
+                   check=True, capture_output=True)
+    subprocess.run([sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_port",
+                    "29517", "train.py", *common, "--runs", str(tmp_path / "two")], cwd=ROOT, env=env,
+                   check=True, capture_output=True)
+    one = torch.load(tmp_path / "one/smoke" / TASK / "afm/final.pt", weights_only=False)
+    two = torch.load(tmp_path / "two/smoke" / TASK / "afm/final.pt", weights_only=False)
+    assert one["step"] == two["step"] == SMOKE.afm_steps
+    for k in one["model"]:
+        torch.testing.assert_close(one["model"][k], two["model"][k], rtol=1e-4, atol=1e-5, msg=k)
+    changed = [k for k in one["model"] if not torch.equal(one["model"][k], train.load_checkpoint(base)["model"].get(k, one["model"][k]))]
+    assert changed        # the run really trained something

@@ -1,0 +1,595 @@
+"""The paper's training protocol (Sec. III-C, IV-D): `python train.py --arm ifm`.
+
+Two stages, both here so a reader sees the whole protocol in one file:
+
+1. the baseline UniVTAC-ACT* (`--arm act`): ACT with its CVAE, trained on the
+   task's training split with UniVTAC's ACT config (the paper uses UniVTAC's
+   released checkpoints; there are none for pybullet, so we train our own);
+2. the AFM family (`--arm afm|ifm|zero-train`): initialised from that baseline
+   checkpoint, current encoders and state projection frozen, trained with the
+   masked action L1 of Eq. 12 for a fixed optimiser budget.
+
+Presets: `paper` holds every number of the paper; `cpu` (the default) keeps
+the architecture and protocol and scales what a 2-core laptop cannot afford;
+`smoke` is tiny, for tests. Every field where a preset differs from `paper`
+is printed when a run starts.
+
+Several processes: `torchrun --nproc_per_node 2 train.py ...` (DDP: gloo on
+CPU, NCCL on GPU); the effective batch of the preset is kept by dividing the
+gradient accumulation by the number of processes.
+"""
+from __future__ import annotations
+
+import argparse
+import contextlib
+import dataclasses
+import hashlib
+import json
+import math
+import os
+import sys
+import time
+from dataclasses import dataclass, field
+
+import h5py
+import numpy as np
+import torch
+import torch.distributed as dist
+
+import act
+import afm
+import oracle
+
+TASK_NAMES = ("put_shelf", "pull_out_key", "lift_bottle", "insert_hdmi", "insert_hole", "insert_tube", "lift_can")
+ARMS = ("act", "afm", "ifm", "zero-train")
+TWO_CAMERA_TASKS = ("insert_tube", "lift_can")
+
+
+def split_episodes(task: str) -> dict[str, range]:
+    """Sec. IV-A: Put Shelf trains on 0-39 (40-49 dev); the others on 0-49; all evaluate on 50-99."""
+    if task == "put_shelf":
+        return {"train": range(0, 40), "dev": range(40, 50), "eval": range(50, 100)}
+    return {"train": range(0, 50), "dev": range(0), "eval": range(50, 100)}
+
+
+# ----------------------------------------------------------------------------- presets
+
+@dataclass(frozen=True)
+class Preset:
+    """Every number of the protocol. Defaults are the paper's (Sec. III-C, IV-D, SPEC section 3)."""
+    name: str = "paper"
+    # demos (must equal the recorded data's SimConfig; UniVTAC renders 320x240 RGB, tactile fed at 256x256)
+    image_size: tuple[int, int] = (240, 320)
+    tactile_size: tuple[int, int] = (256, 256)
+    # ACT (Sec. III-C)
+    chunk: int = 50
+    hidden: int = 512
+    heads: int = 8
+    enc_layers: int = 4
+    dec_layers: int = 7
+    ff: int = 3200
+    dropout: float = 0.1
+    latent: int = 32
+    kl_weight: float = 10.0
+    # oracle (Sec. III-A): at most N future frames per stream
+    n_future: int = 100
+    future_chunk: int = 8           # future frames encoded per pass: memory only, same outputs
+    # baseline UniVTAC-ACT* (UniVTAC's ACT config): constant lr, AdamW
+    act_steps: int = 4000
+    act_batch: int = 64
+    act_lr: float = 1e-5
+    act_wd: float = 1e-4
+    # AFM family (Sec. IV-D)
+    afm_steps: int = 2000
+    micro_batch: int = 1
+    effective_batch: int = 16        # micro 1 x accumulation 8 x 2 GPUs
+    lr: float = 1e-5
+    weight_decay: float = 1e-4
+    gate_lr: float = 1e-3            # gate parameters, no weight decay
+    min_lr: float = 1e-6             # cosine annealing floor
+    clip: float = 1.0
+    diag_every: int = 100
+    ckpt_every: int = 500
+
+    def steps(self, arm: str) -> int:
+        return self.act_steps if arm == "act" else self.afm_steps
+
+    def validate(self) -> None:
+        if self.hidden % self.heads:
+            raise ValueError(f"preset {self.name}: hidden={self.hidden} is not divisible by heads={self.heads}")
+        if self.effective_batch % self.micro_batch:
+            raise ValueError(f"preset {self.name}: effective_batch={self.effective_batch} is not a multiple "
+                             f"of micro_batch={self.micro_batch}")
+
+
+PAPER = Preset()
+PRESETS: dict[str, Preset] = {
+    "paper": PAPER,
+    # 2-core laptop: same architecture and protocol; smaller frames, width,
+    # future frames and step budgets (measured in the README's cost table).
+    "cpu": dataclasses.replace(
+        PAPER, name="cpu", image_size=(64, 64), tactile_size=(32, 32), hidden=128, ff=512, n_future=8,
+        act_steps=1500, act_batch=16, act_lr=1e-4, afm_steps=300, micro_batch=8, effective_batch=8, lr=1e-4,
+        min_lr=1e-5, diag_every=25, ckpt_every=100),
+    # tests only: seconds per run
+    "smoke": dataclasses.replace(
+        PAPER, name="smoke", image_size=(32, 32), tactile_size=(32, 32), chunk=10, hidden=32, heads=2,
+        enc_layers=1, dec_layers=1, ff=64, dropout=0.0, latent=8, n_future=4, future_chunk=2, act_steps=4, act_batch=2,
+        afm_steps=4, micro_batch=1, effective_batch=2, diag_every=2, ckpt_every=2),
+}
+
+
+def deviations(preset: Preset) -> dict[str, tuple]:
+    """{field: (paper value, preset value)} for every field where the preset departs from the paper."""
+    return {f.name: (getattr(PAPER, f.name), getattr(preset, f.name))
+            for f in dataclasses.fields(Preset) if f.name != "name" and getattr(PAPER, f.name) != getattr(preset, f.name)}
+
+
+# ----------------------------------------------------------------------------- demos
+
+@dataclass
+class Demo:
+    """One verified demo in memory: the current-observation streams and every policy call's action."""
+    episode: int
+    qpos: np.ndarray                 # (T, 8) float32
+    images: dict[str, np.ndarray]    # name -> (T, H, W, 3) uint8 (cameras and tac_left / tac_right)
+    action_calls: np.ndarray         # (P, 8) float32, P policy calls; frame t was observed at call frame_every*t
+    frame_every: int                 # policy calls per stored frame (2: the factor of Eq. 2)
+
+    @property
+    def T(self) -> int:
+        return len(self.qpos)
+
+
+def load_demos(data_dir: str, task: str, episodes, preset: Preset) -> tuple[list[Demo], str]:
+    """Load the given episodes' verified demos; returns (demos, manifest sha256).
+
+    The data's recorded SimConfig must match the preset's image sizes: demos,
+    training and evaluation read one task configuration (SPEC section 9).
+    """
+    manifest = oracle.load_manifest(data_dir, task)
+    mpath = oracle.manifest_path(data_dir, task)
+    sim = manifest.get("sim_config", {})
+    want = {"image_size": list(preset.image_size), "tactile_size": list(preset.tactile_size)}
+    got = {"image_size": list(sim.get("image_size", [])), "tactile_size": list(_tactile_size(sim))}
+    if got != want:
+        raise ValueError(f"{mpath}: demos were recorded with {got}, preset {preset.name!r} needs {want}; "
+                         f"record with `python sim_tasks.py --task {task} --preset {preset.name} --out DIR` "
+                         "and pass --data DIR")
+    demos = []
+    for e in episodes:
+        entry = manifest["episodes"].get(str(e))
+        if entry is None or not (entry.get("success") and entry.get("verified")):
+            raise ValueError(f"{mpath}: episode {e} has no verified demo; " + oracle.record_hint(task, str(e)))
+        path = os.path.join(data_dir, task, entry.get("file", f"episode_{e}.hdf5"))
+        if not os.path.isfile(path) or oracle.file_sha256(path) != entry.get("sha256"):
+            raise ValueError(f"{path}: missing or differs from {mpath} (sha256); delete it and "
+                             + oracle.record_hint(task, str(e)))
+        demos.append(_read_demo(path, e))
+    with open(mpath, "rb") as f:
+        manifest_sha = hashlib.sha256(f.read()).hexdigest()
+    return demos, manifest_sha
+
+
+def _tactile_size(sim: dict) -> list:
+    t = sim.get("tactile")
+    return list(t["size"]) if isinstance(t, dict) else list(t or [])
+
+
+def _read_demo(path: str, episode: int) -> Demo:
+    try:
+        with h5py.File(path, "r") as f:
+            images = {name: ds[()] for name, ds in f["observations/images"].items()}
+            return Demo(episode, f["observations/qpos"][()].astype(np.float32), images,
+                        f["action_calls"][()].astype(np.float32), int(f.attrs["frame_every"]))
+    except (OSError, KeyError) as err:
+        raise ValueError(f"{path}: unreadable or truncated demo ({str(err).splitlines()[0]}); "
+                         "delete it and re-record") from None
+
+
+def norm_stats(demos: list[Demo]) -> dict[str, np.ndarray]:
+    """Mean/std of qpos and actions over the TRAINING split only (stored in every checkpoint).
+
+    The std floor of 1e-2 is ACT's: it keeps a near-constant dimension (a
+    gripper that never moves in a task) from blowing up after normalisation.
+    """
+    qpos = np.concatenate([d.qpos for d in demos])
+    actions = np.concatenate([d.action_calls for d in demos])
+    return {"qpos_mean": qpos.mean(0), "qpos_std": np.maximum(qpos.std(0), 1e-2),
+            "action_mean": actions.mean(0), "action_std": np.maximum(actions.std(0), 1e-2)}
+
+
+# ----------------------------------------------------------------------------- batches
+
+def step_items(demos: list[Demo], seed: int, step: int, count: int) -> list[tuple[int, int]]:
+    """The `count` (demo, frame) samples of optimizer step `step`, uniform over all training frames.
+
+    Drawn from a generator keyed by (seed, step) alone, so a resumed run and a
+    run split over several processes (each takes its own slice) see exactly
+    the samples an uninterrupted single-process run sees.
+    """
+    lengths = np.array([d.T for d in demos])
+    flat = np.random.default_rng([seed, step]).integers(0, lengths.sum(), size=count)
+    demo_idx = np.searchsorted(np.cumsum(lengths), flat, side="right")
+    starts = np.concatenate([[0], np.cumsum(lengths)[:-1]])
+    return [(int(i), int(f - starts[i])) for i, f in zip(demo_idx, flat)]
+
+
+def image_tensor(x: np.ndarray) -> torch.Tensor:
+    """(..., H, W, 3) uint8 -> (..., 3, H, W) float32 in [0, 1]."""
+    return torch.from_numpy(np.ascontiguousarray(x)).movedim(-1, -3).float().div_(255.0)
+
+
+def make_batch(demos: list[Demo], items: list[tuple[int, int]], streams: tuple[str, ...], stats: dict,
+               chunk: int, ocfg: oracle.OracleConfig | None) -> dict:
+    """Current observation at frame t, the chunk of policy-call actions from call 2t, and (AFM/IFM) the oracle.
+
+    Actions past the demo's last call are padding (is_pad True): masked out of
+    the L1 (Eq. 12). `ocfg=None` builds no future at all (baseline and
+    Zero-Train never read future frames).
+    """
+    qpos, actions, is_pad, images = [], [], [], {n: [] for n in streams}
+    future = {n: [] for n in streams} | {"phase": [], "mask": []} if ocfg is not None else None
+    for i, t in items:
+        d = demos[i]
+        qpos.append((d.qpos[t] - stats["qpos_mean"]) / stats["qpos_std"])
+        start = t * d.frame_every
+        a = (d.action_calls[start:start + chunk] - stats["action_mean"]) / stats["action_std"]
+        actions.append(np.pad(a, ((0, chunk - len(a)), (0, 0))))
+        is_pad.append(np.arange(chunk) >= len(a))
+        for n in streams:
+            images[n].append(d.images[n][t])
+        if future is not None:
+            idx, phi, mask = oracle.sample_window(t, d.T, ocfg)        # Eq. 1 with tau_ref = t
+            for n in streams:
+                future[n].append(d.images[n][idx])
+            future["phase"].append(phi)
+            future["mask"].append(mask)
+    batch = {"qpos": torch.from_numpy(np.stack(qpos)).float(),
+             "actions": torch.from_numpy(np.stack(actions)).float(),
+             "is_pad": torch.from_numpy(np.stack(is_pad)),
+             "images": {n: image_tensor(np.stack(v)) for n, v in images.items()}}
+    if future is not None:
+        batch["future"] = {n: image_tensor(np.stack(future[n])) for n in streams}
+        batch["future"]["phase"] = torch.from_numpy(np.stack(future["phase"]))
+        batch["future"]["mask"] = torch.from_numpy(np.stack(future["mask"]))
+    return batch
+
+
+# ----------------------------------------------------------------------------- model, optimiser, schedule
+
+def cameras_of(task: str) -> tuple[str, ...]:
+    """The camera contract (Sec. III-A): head + wrist for Insert Tube and Lift Can, head only elsewhere."""
+    return ("cam_high", "cam_wrist") if task in TWO_CAMERA_TASKS else ("cam_high",)
+
+
+def act_config(preset: Preset, task: str) -> act.ACTConfig:
+    return act.ACTConfig(chunk_size=preset.chunk, hidden_dim=preset.hidden, n_heads=preset.heads,
+                         enc_layers=preset.enc_layers, dec_layers=preset.dec_layers, dim_feedforward=preset.ff,
+                         dropout=preset.dropout, latent_dim=preset.latent, kl_weight=preset.kl_weight,
+                         cameras=cameras_of(task))
+
+
+def afm_config(preset: Preset, arm: str) -> afm.AFMConfig:
+    return afm.AFMConfig(n_future=preset.n_future, future_chunk=preset.future_chunk, route=act.ROUTE_OF_ARM[arm])
+
+
+def lr_lambdas(preset: Preset, arm: str, groups: list[dict], total: int) -> list:
+    """Per-group lr multipliers. Baseline: constant (UniVTAC's ACT). AFM family: cosine from each
+    group's base lr (1e-5, gates 1e-3) down to min_lr = 1e-6 at the last of `total` steps (Sec. IV-D)."""
+    if arm == "act":
+        return [lambda step: 1.0 for _ in groups]
+
+    def cosine(base: float):
+        floor = min(preset.min_lr, base) / base
+        return lambda step: floor + (1 - floor) * 0.5 * (1 + math.cos(math.pi * min(step, total) / total))
+    return [cosine(g["lr"]) for g in groups]
+
+
+def build_optimizer(model: act.ACTPolicy, preset: Preset, arm: str, total: int):
+    if arm == "act":
+        groups = [{"name": "default", "params": [p for p in model.parameters() if p.requires_grad],
+                   "lr": preset.act_lr, "weight_decay": preset.act_wd}]
+    else:
+        groups = act.param_groups(model, preset.lr, preset.weight_decay, preset.gate_lr)
+    optimizer = torch.optim.AdamW(groups)
+    scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lr_lambdas(preset, arm, groups, total))
+    return optimizer, scheduler
+
+
+# ----------------------------------------------------------------------------- checkpoints
+
+SOURCE_FILES = ("sim_tasks.py", "tactile.py", "oracle.py", "afm.py", "act.py", "train.py")
+
+
+def code_version() -> str:
+    """sha256 (12 hex) of the source files that define data, model and protocol."""
+    here = os.path.dirname(os.path.abspath(__file__))
+    digest = hashlib.sha256()
+    for name in SOURCE_FILES:
+        with open(os.path.join(here, name), "rb") as f:
+            digest.update(f.read())
+    return digest.hexdigest()[:12]
+
+
+def run_dir(runs: str, preset: str, task: str, arm: str) -> str:
+    return os.path.join(runs, preset, task, arm)
+
+
+def atomic_save(obj: dict, path: str) -> None:
+    tmp = f"{path}.{os.getpid()}.tmp"
+    torch.save(obj, tmp)
+    os.replace(tmp, path)
+
+
+def checkpoint_meta(arm: str, task: str, preset: Preset, step: int, model: act.ACTPolicy, norm: dict,
+                    manifest_sha: str, episodes) -> dict:
+    """What every checkpoint carries so evaluate.py can refuse a mismatched one."""
+    return {"arm": arm, "task": task, "preset": preset.name, "preset_config": dataclasses.asdict(preset),
+            "act_config": dataclasses.asdict(model.cfg),
+            "afm_config": dataclasses.asdict(model.afm_cfg) if model.afm_cfg else None,
+            "step": step, "norm": {k: v.tolist() for k, v in norm.items()},
+            "data": {"manifest_sha256": manifest_sha, "train_episodes": [int(e) for e in episodes]},
+            "code_version": code_version()}
+
+
+def load_checkpoint(path: str, arm: str | None = None, task: str | None = None, preset: str | None = None) -> dict:
+    """torch.load with a one-line refusal for a missing file or one of another arm / task / preset."""
+    if not os.path.isfile(path):
+        raise FileNotFoundError(f"{path}: no checkpoint; train it with `python train.py --arm {arm or 'ARM'} "
+                                f"--task {task or 'TASK'} --preset {preset or 'PRESET'}`")
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=False)
+    except Exception as err:  # a truncated or foreign file: torch raises several types
+        raise ValueError(f"{path}: unreadable checkpoint ({str(err).splitlines()[0]}); delete it and retrain") from None
+    for key, want in (("arm", arm), ("task", task), ("preset", preset)):
+        if want is not None and ckpt.get(key) != want:
+            raise ValueError(f"{path}: checkpoint is for {key} {ckpt.get(key)!r}, not {want!r}")
+    return ckpt
+
+
+def policy_from_checkpoint(ckpt: dict) -> act.ACTPolicy:
+    """Rebuild the policy a checkpoint was trained as and load its weights."""
+    cfg = act.ACTConfig(**ckpt["act_config"])
+    afm_cfg = afm.AFMConfig(**ckpt["afm_config"]) if ckpt["afm_config"] else None
+    model = act.ACTPolicy(cfg, ckpt["arm"], afm_cfg)
+    model.load_state_dict(ckpt["model"])
+    return model
+
+
+# ----------------------------------------------------------------------------- the loop
+
+@dataclass
+class Dist:
+    """Process layout: one process unless launched by torchrun (then DDP)."""
+    rank: int = 0
+    world: int = 1
+    device: torch.device = field(default_factory=lambda: torch.device("cpu"))
+
+    @property
+    def main(self) -> bool:
+        return self.rank == 0
+
+
+def init_dist() -> Dist:
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if world == 1:
+        return Dist(device=torch.device("cuda" if torch.cuda.is_available() else "cpu"))
+    cuda = torch.cuda.is_available()
+    dist.init_process_group("nccl" if cuda else "gloo")
+    rank = dist.get_rank()
+    if cuda:
+        torch.cuda.set_device(int(os.environ.get("LOCAL_RANK", "0")))
+    else:  # share the cores between the processes instead of oversubscribing them
+        torch.set_num_threads(max(1, (os.cpu_count() or 1) // world))
+    return Dist(rank, world, torch.device(f"cuda:{torch.cuda.current_device()}") if cuda else torch.device("cpu"))
+
+
+def to_device(batch, device: torch.device):
+    if isinstance(batch, dict):
+        return {k: to_device(v, device) for k, v in batch.items()}
+    return batch.to(device, non_blocking=True)
+
+
+def batch_layout(preset: Preset, arm: str, world: int) -> tuple[int, int]:
+    """(micro batch, accumulation per process) keeping the preset's effective batch for any process count."""
+    micro, effective = (preset.act_batch, preset.act_batch) if arm == "act" else (preset.micro_batch,
+                                                                                  preset.effective_batch)
+    micro = min(micro, max(1, effective // world))
+    if effective % (micro * world):
+        raise ValueError(f"preset {preset.name}: effective batch {effective} cannot be split into "
+                         f"{world} process(es) x micro batch {micro}; use another --nproc_per_node")
+    return micro, effective // (micro * world)
+
+
+def train(arm: str, task: str, preset: Preset, data_dir: str, runs: str, seed: int = 0, steps: int | None = None,
+          resume: bool = False, episodes=None, log=print) -> str:
+    """Train one arm on one task (on `episodes`, default its training split); returns the final checkpoint path."""
+    dd = init_dist() if not dist.is_initialized() else Dist(dist.get_rank(), dist.get_world_size())
+    steps = steps or preset.steps(arm)
+    out_dir = run_dir(runs, preset.name, task, arm)
+    os.makedirs(out_dir, exist_ok=True)
+    episodes = list(split_episodes(task)["train"] if episodes is None else episodes)
+    demos, manifest_sha = load_demos(data_dir, task, episodes, preset)
+    norm = norm_stats(demos)
+    torch.manual_seed(seed)
+    if arm == "act":
+        model = act.ACTPolicy(act_config(preset, task), "act")
+    else:
+        base_path = os.path.join(run_dir(runs, preset.name, task, "act"), "final.pt")
+        base = load_checkpoint(base_path, "act", task, preset.name)
+        if base["data"]["manifest_sha256"] != manifest_sha:
+            raise ValueError(f"{base_path}: baseline was trained on other demos (manifest hash differs); "
+                             f"retrain it with `python train.py --arm act --task {task} --preset {preset.name}`")
+        model = act.ACTPolicy.from_baseline(policy_from_checkpoint(base), arm, afm_config(preset, arm))
+        norm = {k: np.asarray(v, np.float32) for k, v in base["norm"].items()}   # the baseline's statistics
+    model.to(dd.device)
+    optimizer, scheduler = build_optimizer(model, preset, arm, steps)
+    start = 0
+    resume_path = os.path.join(out_dir, "resume.pt")
+    if resume and os.path.isfile(resume_path):
+        state = load_checkpoint(resume_path, arm, task, preset.name)
+        model.load_state_dict(state["model"])
+        optimizer.load_state_dict(state["optimizer"])
+        scheduler.load_state_dict(state["scheduler"])
+        start = state["step"]
+        log(f"resuming {resume_path} at step {start}")
+    elif resume:
+        log(f"--resume: no {resume_path} yet, starting from step 0")
+    net = model
+    if dd.world > 1:
+        net = torch.nn.parallel.DistributedDataParallel(model, find_unused_parameters=arm == "zero-train")
+    micro, accum = batch_layout(preset, arm, dd.world)
+    ocfg = oracle.OracleConfig(n_future=preset.n_future) if arm in ("afm", "ifm") else None
+    streams = model.cfg.streams
+    log_path = os.path.join(out_dir, "log.jsonl")
+    if dd.main:
+        trim_log(log_path, start)
+    clip = preset.clip if arm != "act" else None
+    model.train()
+    t0 = time.time()
+    for step in range(start, steps):
+        torch.manual_seed(int(np.random.SeedSequence([seed, step, dd.rank]).generate_state(1)[0]))  # dropout/CVAE noise keyed by step: exact resume
+        items = step_items(demos, seed, step, micro * accum * dd.world)
+        mine = items[dd.rank * micro * accum:(dd.rank + 1) * micro * accum]
+        optimizer.zero_grad(set_to_none=True)
+        total = 0.0
+        for k in range(accum):
+            batch = to_device(make_batch(demos, mine[k * micro:(k + 1) * micro], streams, norm,
+                                         preset.chunk, ocfg), dd.device)
+            sync = k == accum - 1
+            with (net.no_sync() if dd.world > 1 and not sync else contextlib.nullcontext()):
+                out = net(batch["qpos"], batch["images"], batch["actions"], batch["is_pad"], batch.get("future"))
+                losses = model.loss(out, batch["actions"], batch["is_pad"])
+                (losses["loss"] / accum).backward()
+            total += losses["loss"].item() / accum
+        lrs = {g["name"]: g["lr"] for g in optimizer.param_groups}     # the lr this step used
+        grad_norm = optimizer_step(optimizer, scheduler, clip)
+        done = step + 1
+        if dd.main and (done % preset.diag_every == 0 or done == steps or done == start + 1):
+            record = {"step": done, "loss": total, "grad_norm": grad_norm,
+                      "lr": lrs,
+                      "sec_per_step": (time.time() - t0) / (done - start), **model.diagnostics(out)}
+            append_jsonl(log_path, record)
+            log(f"[{arm} {task}] step {done}/{steps} loss {total:.4f} grad {grad_norm:.3f} "
+                f"{record['sec_per_step']:.2f}s/step")
+        if dd.main and (done % preset.ckpt_every == 0 or done == steps):
+            meta = checkpoint_meta(arm, task, preset, done, model, norm, manifest_sha, episodes)
+            atomic_save(meta | {"model": model.state_dict(), "optimizer": optimizer.state_dict(),
+                                "scheduler": scheduler.state_dict()}, resume_path)
+    final = os.path.join(out_dir, "final.pt")
+    if dd.main:
+        meta = checkpoint_meta(arm, task, preset, steps, model, norm, manifest_sha, episodes)
+        atomic_save(meta | {"model": model.state_dict()}, final)
+        log(f"[{arm} {task}] wrote {final}")
+    if dd.world > 1:
+        dist.barrier()
+    return final
+
+
+def optimizer_step(optimizer, scheduler, clip: float | None) -> float:
+    """Clip the global gradient norm (1.0 in the AFM family; the baseline is not clipped), step, advance
+    the schedule. Returns the norm before clipping (logged as grad_norm)."""
+    params = [p for g in optimizer.param_groups for p in g["params"]]
+    grad_norm = torch.nn.utils.clip_grad_norm_(params, clip if clip else float("inf")).item()
+    optimizer.step()
+    scheduler.step()
+    return grad_norm
+
+
+def append_jsonl(path: str, record: dict) -> None:
+    with open(path, "a") as f:
+        f.write(json.dumps(record) + "\n")
+
+
+def trim_log(path: str, step: int) -> None:
+    """On resume, drop log lines past the checkpoint (written by the interrupted run after it)."""
+    if not os.path.isfile(path):
+        return
+    with open(path) as f:
+        lines = [ln for ln in f if ln.strip().endswith("}") and json.loads(ln)["step"] <= step]
+    tmp = path + ".tmp"
+    with open(tmp, "w") as f:
+        f.writelines(lines)
+    os.replace(tmp, path)
+
+
+# ----------------------------------------------------------------------------- the command
+
+def sim_config(preset: Preset):
+    import sim_tasks
+    return sim_tasks.SimConfig(image_size=tuple(preset.image_size), tactile=tuple(preset.tactile_size))
+
+
+def parse_episodes(text: str) -> list[int]:
+    """'0-39' or '0,3,7' or '0-9,20' -> sorted episode list."""
+    out: set[int] = set()
+    try:
+        for part in text.split(","):
+            lo, _, hi = part.partition("-")
+            out.update(range(int(lo), int(hi or lo) + 1))
+    except ValueError:
+        raise ValueError(f"--episodes {text!r}: use ranges like 0-39 or lists like 0,3,7") from None
+    return sorted(out)
+
+
+def ensure_demos(task: str, preset: Preset, data_dir: str, episodes, workers: int, log=print) -> None:
+    """Record whichever of `episodes` have no verified demo yet (the recorder skips finished ones)."""
+    import sim_tasks
+    try:
+        manifest = oracle.load_manifest(data_dir, task)
+        have = {int(e) for e, row in manifest["episodes"].items() if row.get("success") and row.get("verified")}
+    except FileNotFoundError:
+        have = set()
+    missing = sorted(set(episodes) - have)
+    if missing:
+        log(f"{len(missing)} demos of {task} are missing in {data_dir}: recording them with the scripted expert")
+        sim_tasks.record(task, missing, data_dir, sim_config(preset), workers=workers)
+
+
+def parse_args(argv=None) -> argparse.Namespace:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    ap.add_argument("--arm", required=True, choices=ARMS, help="act = UniVTAC-ACT* baseline; afm, ifm, zero-train")
+    ap.add_argument("--task", default="put_shelf", choices=TASK_NAMES)
+    ap.add_argument("--preset", default="cpu", choices=sorted(PRESETS))
+    ap.add_argument("--data", default="data", help="demo folder (data/<task>/episode_<e>.hdf5 + manifest.json)")
+    ap.add_argument("--runs", default="runs", help="checkpoints and logs go to RUNS/<preset>/<task>/<arm>/")
+    ap.add_argument("--episodes", default=None, help="training episodes, e.g. 0-39 (default: the task's split)")
+    ap.add_argument("--steps", type=int, default=None, help="optimizer steps (default: the preset's)")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--resume", action="store_true", help="continue from RUNS/.../resume.pt")
+    ap.add_argument("--workers", type=int, default=max(1, min(2, os.cpu_count() or 1)),
+                    help="recorder processes if demos must be recorded first")
+    return ap.parse_args(argv)
+
+
+def main(argv=None) -> None:
+    args = parse_args(argv)
+    preset = PRESETS[args.preset]
+    preset.validate()
+    if args.steps is not None and args.steps < 1:
+        raise SystemExit(f"--steps {args.steps}: must be >= 1")
+    torchrun = int(os.environ.get("WORLD_SIZE", "1")) > 1
+    if int(os.environ.get("RANK", "0")) == 0:
+        print(f"preset {preset.name}: deviations from the paper (field: paper -> here):")
+        for name, (paper, here) in deviations(preset).items():
+            print(f"  {name}: {paper} -> {here}")
+    episodes = parse_episodes(args.episodes) if args.episodes else list(split_episodes(args.task)["train"])
+    if not torchrun:
+        ensure_demos(args.task, preset, args.data, episodes, args.workers)
+    base = os.path.join(run_dir(args.runs, preset.name, args.task, "act"), "final.pt")
+    if args.arm != "act" and not os.path.isfile(base):
+        if torchrun:
+            raise SystemExit(f"{base}: no baseline checkpoint; train it first (python train.py --arm act "
+                             f"--task {args.task} --preset {preset.name})")
+        print(f"no baseline checkpoint at {base}: training UniVTAC-ACT* (--arm act) first")
+        train("act", args.task, preset, args.data, args.runs, args.seed, episodes=episodes)
+    train(args.arm, args.task, preset, args.data, args.runs, args.seed, args.steps, args.resume, episodes)
+
+
+if __name__ == "__main__":
+    try:
+        main()
+    except (ValueError, FileNotFoundError) as err:
+        raise SystemExit(f"error: {err}")

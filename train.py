@@ -220,6 +220,13 @@ def image_tensor(x: np.ndarray) -> torch.Tensor:
     return torch.from_numpy(np.ascontiguousarray(x)).movedim(-1, -3).float().div_(255.0)
 
 
+def preprocess(qpos: np.ndarray, images: dict[str, np.ndarray], stats: dict) -> tuple[torch.Tensor, dict]:
+    """The one preprocessing of training and evaluation: qpos (B, 8) normalised with the training
+    split's statistics, images name -> (B, H, W, 3) uint8 to (B, 3, H, W) float in [0, 1]."""
+    q = torch.from_numpy((qpos - stats["qpos_mean"]) / stats["qpos_std"]).float()
+    return q, {n: image_tensor(v) for n, v in images.items()}
+
+
 def make_batch(demos: list[Demo], items: list[tuple[int, int]], streams: tuple[str, ...], stats: dict,
                chunk: int, ocfg: oracle.OracleConfig | None) -> dict:
     """Current observation at frame t, the chunk of policy-call actions from call 2t, and (AFM/IFM) the oracle.
@@ -228,27 +235,25 @@ def make_batch(demos: list[Demo], items: list[tuple[int, int]], streams: tuple[s
     the L1 (Eq. 12). `ocfg=None` builds no future at all (baseline and
     Zero-Train never read future frames).
     """
-    qpos, actions, is_pad, images = [], [], [], {n: [] for n in streams}
+    actions, is_pad = [], []
     future = {n: [] for n in streams} | {"phase": [], "mask": []} if ocfg is not None else None
     for i, t in items:
         d = demos[i]
-        qpos.append((d.qpos[t] - stats["qpos_mean"]) / stats["qpos_std"])
         start = t * d.frame_every
         a = (d.action_calls[start:start + chunk] - stats["action_mean"]) / stats["action_std"]
         actions.append(np.pad(a, ((0, chunk - len(a)), (0, 0))))
         is_pad.append(np.arange(chunk) >= len(a))
-        for n in streams:
-            images[n].append(d.images[n][t])
         if future is not None:
             idx, phi, mask = oracle.sample_window(t, d.T, ocfg)        # Eq. 1 with tau_ref = t
             for n in streams:
                 future[n].append(d.images[n][idx])
             future["phase"].append(phi)
             future["mask"].append(mask)
-    batch = {"qpos": torch.from_numpy(np.stack(qpos)).float(),
+    qpos, images = preprocess(np.stack([demos[i].qpos[t] for i, t in items]),
+                              {n: np.stack([demos[i].images[n][t] for i, t in items]) for n in streams}, stats)
+    batch = {"qpos": qpos, "images": images,
              "actions": torch.from_numpy(np.stack(actions)).float(),
-             "is_pad": torch.from_numpy(np.stack(is_pad)),
-             "images": {n: image_tensor(np.stack(v)) for n, v in images.items()}}
+             "is_pad": torch.from_numpy(np.stack(is_pad))}
     if future is not None:
         batch["future"] = {n: image_tensor(np.stack(future[n])) for n in streams}
         batch["future"]["phase"] = torch.from_numpy(np.stack(future["phase"]))

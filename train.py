@@ -74,6 +74,8 @@ class Preset:
     # oracle (Sec. III-A): at most N future frames per stream
     n_future: int = 100
     future_chunk: int = 8           # future frames encoded per pass: memory only, same outputs
+    train_future_encoders: bool = True   # paper: the future ResNet-18s train; False freezes them at their
+                                         # baseline copies, so their features are computed once per demo frame
     # baseline UniVTAC-ACT* (UniVTAC's ACT config): constant lr, AdamW
     act_steps: int = 4000
     act_batch: int = 64
@@ -109,6 +111,7 @@ PRESETS: dict[str, Preset] = {
     # future frames and step budgets (measured in the README's cost table).
     "cpu": dataclasses.replace(
         PAPER, name="cpu", image_size=(64, 64), tactile_size=(32, 32), hidden=128, ff=512, n_future=8,
+        train_future_encoders=False,
         act_steps=1500, act_batch=16, act_lr=1e-4, afm_steps=300, micro_batch=8, effective_batch=8, lr=1e-4,
         min_lr=1e-5, diag_every=25, ckpt_every=100),
     # tests only: seconds per run
@@ -228,37 +231,52 @@ def preprocess(qpos: np.ndarray, images: dict[str, np.ndarray], stats: dict) -> 
 
 
 def make_batch(demos: list[Demo], items: list[tuple[int, int]], streams: tuple[str, ...], stats: dict,
-               chunk: int, ocfg: oracle.OracleConfig | None) -> dict:
+               chunk: int, ocfg: oracle.OracleConfig | None, encoded: list[dict] | None = None) -> dict:
     """Current observation at frame t, the chunk of policy-call actions from call 2t, and (AFM/IFM) the oracle.
 
     Actions past the demo's last call are padding (is_pad True): masked out of
     the L1 (Eq. 12). `ocfg=None` builds no future at all (baseline and
-    Zero-Train never read future frames).
+    Zero-Train never read future frames). With `encoded` (frozen future
+    encoders, see `encode_demos`) the future comes as gathered features
+    ('future_streams') instead of images.
     """
-    actions, is_pad = [], []
-    future = {n: [] for n in streams} | {"phase": [], "mask": []} if ocfg is not None else None
+    actions, is_pad, windows = [], [], []
     for i, t in items:
         d = demos[i]
         start = t * d.frame_every
         a = (d.action_calls[start:start + chunk] - stats["action_mean"]) / stats["action_std"]
         actions.append(np.pad(a, ((0, chunk - len(a)), (0, 0))))
         is_pad.append(np.arange(chunk) >= len(a))
-        if future is not None:
-            idx, phi, mask = oracle.sample_window(t, d.T, ocfg)        # Eq. 1 with tau_ref = t
-            for n in streams:
-                future[n].append(d.images[n][idx])
-            future["phase"].append(phi)
-            future["mask"].append(mask)
+        if ocfg is not None:
+            windows.append(oracle.sample_window(t, d.T, ocfg))        # Eq. 1 with tau_ref = t
     qpos, images = preprocess(np.stack([demos[i].qpos[t] for i, t in items]),
                               {n: np.stack([demos[i].images[n][t] for i, t in items]) for n in streams}, stats)
     batch = {"qpos": qpos, "images": images,
              "actions": torch.from_numpy(np.stack(actions)).float(),
              "is_pad": torch.from_numpy(np.stack(is_pad))}
-    if future is not None:
-        batch["future"] = {n: image_tensor(np.stack(future[n])) for n in streams}
-        batch["future"]["phase"] = torch.from_numpy(np.stack(future["phase"]))
-        batch["future"]["mask"] = torch.from_numpy(np.stack(future["mask"]))
+    if ocfg is None:
+        return batch
+    future = {"phase": torch.from_numpy(np.stack([w[1] for w in windows])),
+              "mask": torch.from_numpy(np.stack([w[2] for w in windows]))}
+    if encoded is None:
+        batch["future"] = future | {n: image_tensor(np.stack([demos[i].images[n][w[0]] for (i, _), w in
+                                                               zip(items, windows)])) for n in streams}
+    else:
+        batch["future_streams"] = future | {m: torch.stack([encoded[i][m][w[0]] for (i, _), w in
+                                                             zip(items, windows)]) for m in afm.MODALITIES}
     return batch
+
+
+@torch.no_grad()
+def encode_demos(model: act.ACTPolicy, demos: list[Demo]) -> list[dict[str, torch.Tensor]]:
+    """Eq. 3 once over every training frame, for frozen future encoders: per demo {'H','L','R': (T, D)}.
+
+    Exact, not an approximation: a frozen ResNet-18 (frozen batch norm, no
+    dropout) maps a frame to the same features at every step.
+    """
+    names = model.future.encoders.stream_names
+    return [{m: x[0] for m, x in model.future.encode_frames({n: image_tensor(d.images[n])[None] for n in names}).items()}
+            for d in demos]
 
 
 # ----------------------------------------------------------------------------- model, optimiser, schedule
@@ -428,6 +446,8 @@ def train(arm: str, task: str, preset: Preset, data_dir: str, runs: str, seed: i
                              f"retrain it with `python train.py --arm act --task {task} --preset {preset.name}`")
         model = act.ACTPolicy.from_baseline(policy_from_checkpoint(base), arm, afm_config(preset, arm))
         norm = {k: np.asarray(v, np.float32) for k, v in base["norm"].items()}   # the baseline's statistics
+    if arm != "act" and not preset.train_future_encoders:
+        model.future.encoders.requires_grad_(False)
     model.to(dd.device)
     optimizer, scheduler = build_optimizer(model, preset, arm, steps)
     start = 0
@@ -447,6 +467,7 @@ def train(arm: str, task: str, preset: Preset, data_dir: str, runs: str, seed: i
     micro, accum = batch_layout(preset, arm, dd.world)
     ocfg = oracle.OracleConfig(n_future=preset.n_future) if arm in ("afm", "ifm") else None
     streams = model.cfg.streams
+    encoded = encode_demos(model, demos) if ocfg is not None and not preset.train_future_encoders else None
     log_path = os.path.join(out_dir, "log.jsonl")
     if dd.main:
         trim_log(log_path, start)
@@ -461,10 +482,11 @@ def train(arm: str, task: str, preset: Preset, data_dir: str, runs: str, seed: i
         total = 0.0
         for k in range(accum):
             batch = to_device(make_batch(demos, mine[k * micro:(k + 1) * micro], streams, norm,
-                                         preset.chunk, ocfg), dd.device)
+                                         preset.chunk, ocfg, encoded), dd.device)
             sync = k == accum - 1
             with (net.no_sync() if dd.world > 1 and not sync else contextlib.nullcontext()):
-                out = net(batch["qpos"], batch["images"], batch["actions"], batch["is_pad"], batch.get("future"))
+                out = net(batch["qpos"], batch["images"], batch["actions"], batch["is_pad"], batch.get("future"),
+                          batch.get("future_streams"))
                 losses = model.loss(out, batch["actions"], batch["is_pad"])
                 (losses["loss"] / accum).backward()
             total += losses["loss"].item() / accum

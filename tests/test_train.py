@@ -183,3 +183,37 @@ def test_two_process_ddp_matches_one_process(trained, tmp_path):
         torch.testing.assert_close(one["model"][k], two["model"][k], rtol=1e-4, atol=1e-5, msg=k)
     changed = [k for k in one["model"] if not torch.equal(one["model"][k], train.load_checkpoint(base)["model"].get(k, one["model"][k]))]
     assert changed        # the run really trained something
+
+
+def test_frozen_future_encoders_are_encoded_once_and_stay_frozen(trained, tmp_path):
+    """cpu preset path: future features computed once per demo frame give the same outputs as images."""
+    data, runs, base = trained
+    frozen = dataclasses.replace(SMOKE, name="smoke", train_future_encoders=False)
+    demos, _ = train.load_demos(data, TASK, EPISODES, frozen)
+    model = act.ACTPolicy.from_baseline(train.policy_from_checkpoint(train.load_checkpoint(base)), "afm",
+                                        train.afm_config(frozen, "afm")).eval()
+    torch.nn.init.constant_(model.future.slot_gate, 0.5)          # open the gates so slots reach the actions
+    ocfg = train.oracle.OracleConfig(n_future=frozen.n_future)
+    stats = {k: np.asarray(v, np.float32) for k, v in train.load_checkpoint(base)["norm"].items()}
+    items = [(0, 0), (1, 5)]
+    streams = model.cfg.streams
+    with torch.no_grad():
+        by_image = train.make_batch(demos, items, streams, stats, frozen.chunk, ocfg)
+        by_feature = train.make_batch(demos, items, streams, stats, frozen.chunk, ocfg,
+                                      train.encode_demos(model, demos))
+        a = model(by_image["qpos"], by_image["images"], future=by_image["future"])["a_hat"]
+        b = model(by_feature["qpos"], by_feature["images"], future_streams=by_feature["future_streams"])["a_hat"]
+    torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-5)
+    os.makedirs(tmp_path / "smoke" / TASK / "act")
+    os.link(base, tmp_path / "smoke" / TASK / "act" / "final.pt")
+    final = train.train("afm", TASK, frozen, data, str(tmp_path), episodes=EPISODES, log=lambda *_: None)
+    after = torch.load(final, weights_only=False)["model"]
+    before = train.load_checkpoint(base)["model"]
+    for k, v in after.items():
+        if k.startswith("future.encoders."):
+            src = k.replace("future.encoders.cams.", "current_cams.").replace("future.encoders.tacs.", "current_tacs.")
+            assert torch.equal(v, before[src]), k
+    torch.manual_seed(0)                                           # train()'s own initialisation, seed 0
+    init = act.ACTPolicy.from_baseline(train.policy_from_checkpoint(train.load_checkpoint(base)), "afm",
+                                       train.afm_config(frozen, "afm"))
+    assert not torch.equal(after["future.reader.slots"], init.future.reader.slots.detach())  # the reader trained

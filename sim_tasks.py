@@ -28,6 +28,8 @@ import numpy as np
 import pybullet as p
 import pybullet_data
 
+import tactile
+
 PANDA_ARM_JOINTS = tuple(range(7))   # revolute joints 0-6
 PANDA_FINGER_JOINTS = (9, 10)        # prismatic, 0-0.04 m each, 20 N
 PANDA_GRASP_LINK = 11                # panda_grasptarget: hand + 0.105 m, the IK end effector
@@ -113,7 +115,6 @@ class SimConfig:
         return self.physics_hz // self.control_hz
 
     def tactile_config(self):
-        import tactile
         if self.tactile is None:
             return tactile.TactileConfig()
         if isinstance(self.tactile, tactile.TactileConfig):
@@ -133,7 +134,6 @@ class SimConfig:
         d["image_size"] = tuple(d["image_size"])
         t = d.get("tactile")
         if isinstance(t, dict):
-            import tactile
             d["tactile"] = tactile.TactileConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in t.items()})
         elif isinstance(t, list):
             d["tactile"] = tuple(t)
@@ -305,7 +305,6 @@ class Env:
 
     def _tactile(self):
         if not self.tactile_sensors:
-            import tactile
             self.tactile_sensors = tactile.attach_panda(self.client, self.robot, self.sim.tactile_config())
             for s in self.tactile_sensors:
                 s.reset()
@@ -416,7 +415,8 @@ def add_cylinder(env: Env, pos, radius: float, height: float, rgba, mass: float,
                  friction: float = 0.8, spinning_friction: float = 0.0, rolling_friction: float = 0.0) -> int:
     c = env.client
     col = p.createCollisionShape(p.GEOM_CYLINDER, radius=radius, height=height, physicsClientId=c)
-    vis = p.createVisualShape(p.GEOM_CYLINDER, radius=radius, length=height, rgbaColor=rgba, physicsClientId=c)
+    # finely tessellated visual: pybullet's ~16-sided cylinder would print facets into the tactile gel
+    vis = tactile.smooth_visual(c, "cylinder", radius, height, rgba)
     body = p.createMultiBody(mass, col, vis, pos, orn, physicsClientId=c)
     p.changeDynamics(body, -1, lateralFriction=friction, spinningFriction=spinning_friction,
                      rollingFriction=rolling_friction, physicsClientId=c)

@@ -168,3 +168,10 @@ def test_cli_list_and_episode_parsing(capsys):
     with pytest.raises(ValueError, match="--episodes"):
         st.parse_episodes("a-b")
     assert st.main(["--task", "nope"]) == 2
+
+
+def test_sim_config_round_trips_through_json():
+    sim = st.SimConfig(image_size=(48, 64), tactile=(24, 24))
+    d = json.loads(json.dumps(sim.to_dict()))
+    assert st.SimConfig.from_dict(d).to_dict() == sim.to_dict()
+    assert d["tactile"]["size"] == [24, 24] and sim.steps_per_call == 24

@@ -39,7 +39,6 @@ PANDA_ARM_FORCES = (87.0, 87.0, 87.0, 87.0, 12.0, 12.0, 12.0)
 PANDA_FINGER_FORCE = 20.0
 PANDA_MAX_WIDTH = 0.08               # gripper opening width = sum of both finger joints
 PANDA_HOME = (0.0, -0.5, 0.0, -2.3, 0.0, 1.8, math.pi / 4)   # hand down, grasp target ~(0.36, 0, 0.40)
-TOP_DOWN = (math.pi, 0.0, 0.0)       # Euler of a hand pointing down, fingers closing along world y
 
 
 def lowpoly_panda_urdf() -> str:

@@ -110,15 +110,31 @@ PRESETS: dict[str, Preset] = {
     # 2-core laptop: same architecture and protocol; smaller frames, width,
     # future frames and step budgets (measured in the README's cost table).
     "cpu": dataclasses.replace(
-        PAPER, name="cpu", image_size=(64, 64), tactile_size=(32, 32), hidden=128, ff=512, n_future=8,
-        train_future_encoders=False,
-        act_steps=1500, act_batch=16, act_lr=1e-4, afm_steps=300, micro_batch=8, effective_batch=8, lr=1e-4,
-        min_lr=1e-5, diag_every=25, ckpt_every=100),
+        PAPER, name="cpu", image_size=(64, 64), tactile_size=(32, 32), hidden=128, ff=512,
+        train_future_encoders=False, act_steps=2000, act_batch=8, act_lr=1e-4, afm_steps=500,
+        micro_batch=16, lr=1e-4, diag_every=50, ckpt_every=100),
     # tests only: seconds per run
     "smoke": dataclasses.replace(
         PAPER, name="smoke", image_size=(32, 32), tactile_size=(32, 32), chunk=10, hidden=32, heads=2,
         enc_layers=1, dec_layers=1, ff=64, dropout=0.0, latent=8, n_future=4, future_chunk=2, act_steps=4, act_batch=2,
         afm_steps=4, micro_batch=1, effective_batch=2, diag_every=2, ckpt_every=2),
+}
+
+
+WHY = {  # printed beside each deviation when a run starts
+    "image_size": "rendering and ResNet cost on CPU",
+    "tactile_size": "rendering and ResNet cost on CPU",
+    "hidden": "transformer cost on CPU (layers, heads, chunk kept)",
+    "ff": "transformer cost on CPU",
+    "train_future_encoders": "their backward dominates AFM cost; frozen copies are encoded once per frame",
+    "act_steps": "CPU budget",
+    "act_batch": "CPU budget",
+    "act_lr": "backbones start random here (no pretrained weights offline) and train fewer steps",
+    "afm_steps": "CPU budget",
+    "micro_batch": "memory only: the effective batch is unchanged",
+    "lr": "4x fewer steps than the paper",
+    "diag_every": "shorter run",
+    "ckpt_every": "shorter run, resumable more often",
 }
 
 
@@ -601,7 +617,7 @@ def main(argv=None) -> None:
     if int(os.environ.get("RANK", "0")) == 0:
         print(f"preset {preset.name}: deviations from the paper (field: paper -> here):")
         for name, (paper, here) in deviations(preset).items():
-            print(f"  {name}: {paper} -> {here}")
+            print(f"  {name}: {paper} -> {here}" + (f"  ({WHY[name]})" if name in WHY else ""))
     episodes = parse_episodes(args.episodes) if args.episodes else list(split_episodes(args.task)["train"])
     if not torchrun:
         ensure_demos(args.task, preset, args.data, episodes, args.workers)

@@ -1,4 +1,12 @@
-"""Evaluation (paper Sec. IV-B/C): the results files, Table 1, Table 2 and Fig. 3 from measured rollouts.
+"""Evaluation (paper Sec. IV-B/C): fair rollouts of every condition, then Table 1, Table 2 and Fig. 3.
+
+`python evaluate.py --task put_shelf --conditions act,zero-train,ifm,forced-zero,oracle --episodes 50-99`
+rolls every condition out on the same episodes with one evaluator: the same
+reset seeds (results/<task>/mapping.json, taken from the data manifest and
+checked before every run), preprocessing (train.preprocess) and normalisation
+(the checkpoint's), temporal aggregation, horizon, early stop on success and
+camera contract. The conditions differ only in the checkpoint they load and
+in what the future memory is given (`future_inputs`).
 
 Every rollout appends one JSON line to results/<task>/<condition>.jsonl; the
 tables and the figure are regenerated from those lines alone
@@ -11,19 +19,30 @@ labelled as measured by this project.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import hashlib
 import io
 import json
 import math
+import multiprocessing as mp
 import os
 import sys
 import tempfile
 import textwrap
+import time
 from dataclasses import asdict, dataclass, field
 from fractions import Fraction
 from typing import Sequence
 
+import numpy as np
+import torch
 from PIL import Image, ImageDraw, ImageFont
+from tqdm import tqdm
+
+import act
+import oracle
+import sim_tasks
+import train
 
 # Condition keys (CLI) -> Table 1 column names, in the paper's column order (Sec. IV-C).
 CONDITIONS = {
@@ -33,6 +52,9 @@ CONDITIONS = {
     "forced-zero": "AFM Forced-Zero",
     "oracle": "AFM Oracle",
 }
+# Condition -> the arm whose checkpoint it loads (Sec. IV-C): Forced-Zero is the AFM Oracle checkpoint.
+CONDITION_ARMS = {"act": "act", "zero-train": "zero-train", "ifm": "ifm", "forced-zero": "afm", "oracle": "afm"}
+ORACLE_CONDITIONS = ("ifm", "oracle")   # given the paired demo's frames at evaluation
 BASELINE = "act"
 FAMILY = ("zero-train", "ifm", "forced-zero", "oracle")  # Table 2 / Fig. 3 columns
 FAMILY_SHORT = {"zero-train": "Zero-Train", "ifm": "IFM", "forced-zero": "Forced-Zero", "oracle": "Oracle"}
@@ -56,6 +78,19 @@ class TableConfig:
     average_decimals: int = 1                   # "14.9%" as in the paper's Average row and Table 2
 
 
+@dataclass(frozen=True)
+class EvalConfig:
+    preset: str = "cpu"               # train.PRESETS key: image sizes and the runs/<preset>/ checkpoints
+    data: str = "data"                # demos: the manifest's reset seeds and the oracle's reference frames
+    runs: str = "runs"
+    results: str = "results"
+    workers: int = 2                  # rollout processes (one torch thread each)
+    max_calls: int | None = None      # cap on policy calls per rollout; None = the task's horizon (the protocol).
+                                      # A cap is a deviation: it is recorded in every line and table footer
+    gif: str | None = None            # write the first rollout (first condition, first episode) as a GIF
+    gif_scale: int = 3                # nearest-neighbour upscaling of the GIF
+
+
 # ---------------------------------------------------------------------------
 # Results files: one JSON line per rollout
 # ---------------------------------------------------------------------------
@@ -68,8 +103,11 @@ class RolloutResult:
     success: bool
     steps: int                # policy calls until success or the horizon
     seconds: float
-    checkpoint: str           # sha256 of the checkpoint file that acted
+    checkpoint: str           # sha256 (12 hex) of the checkpoint file that acted
     predicate_version: str    # version of the success predicate that judged it
+    condition: str            # CONDITIONS key; must match the file it is in
+    mapping: str              # sha256 (12 hex) of results/<task>/mapping.json's rows when it ran
+    horizon: int              # policy-call limit in force: the task's horizon unless EvalConfig.max_calls capped it
 
 
 REQUIRED_FIELDS = tuple(RolloutResult.__dataclass_fields__)
@@ -131,6 +169,7 @@ class Tally:
     counts: dict[tuple[str, str], tuple[int, int]] = field(default_factory=dict)  # -> (successes, rollouts)
     files: list[str] = field(default_factory=list)
     predicates: dict[str, str] = field(default_factory=dict)    # task -> predicate version
+    horizons: dict[str, int] = field(default_factory=dict)      # task -> policy-call limit of its rollouts
     mapping: dict[str, dict[int, int]] = field(default_factory=dict)  # task -> episode -> reset seed
     checkpoints: set[str] = field(default_factory=set)
 
@@ -151,8 +190,10 @@ class Tally:
     def footer(self, results_dir: str) -> str:
         rollouts = sum(n for _, n in self.counts.values())
         predicates = ", ".join(sorted(set(self.predicates.values())))
+        horizons = ", ".join(f"{TASK_NAMES[t]} {h}" for t, h in self.horizons.items())
         return (f"Measured by this project (pybullet), not the paper's numbers: {rollouts} rollouts from "
                 f"{len(self.files)} files `{results_dir}/<task>/<condition>.jsonl`; predicate {predicates}; "
+                f"horizon (policy calls) {horizons}; "
                 f"episode->seed mapping sha256 {self.mapping_digest()[:12]}; {len(self.checkpoints)} checkpoints; "
                 f"regenerate with `python evaluate.py --tables-only --results {results_dir}`")
 
@@ -161,8 +202,9 @@ def tally(results_dir: str, tasks: Sequence[str] = tuple(TASK_NAMES)) -> Tally:
     """Count successes for every results file present, refusing results that were not produced fairly.
 
     Fairness (Sec. IV-B): within a task every condition must have used the same
-    reset seed for each episode and the same success predicate; otherwise the
-    cells of one row are not comparable and the table is refused.
+    reset seed for each episode, the same success predicate and the same
+    horizon; otherwise the cells of one row are not comparable and the table is
+    refused.
     """
     out = Tally()
     for task in tasks:
@@ -178,11 +220,18 @@ def tally(results_dir: str, tasks: Sequence[str] = tuple(TASK_NAMES)) -> Tally:
                 if seed != int(record["seed"]):
                     raise ValueError(f"{path}: episode {episode} ran from reset seed {record['seed']} but another "
                                      f"condition of {task} used {seed}; rerun it with the task's manifest mapping")
+                if record["condition"] != condition:
+                    raise ValueError(f"{path}: episode {episode} is a rollout of condition {record['condition']!r}, "
+                                     f"not {condition!r}; the file was edited or moved: delete that line")
                 predicate = out.predicates.setdefault(task, str(record["predicate_version"]))
                 if predicate != str(record["predicate_version"]):
                     raise ValueError(f"{path}: episode {episode} was judged by predicate "
                                      f"{record['predicate_version']!r}, other {task} results by {predicate!r}; "
                                      "rerun the outdated condition")
+                horizon = out.horizons.setdefault(task, int(record["horizon"]))
+                if horizon != int(record["horizon"]):
+                    raise ValueError(f"{path}: episode {episode} ran with a horizon of {record['horizon']} policy "
+                                     f"calls, other {task} results with {horizon}; rerun it with the same --max-calls")
                 out.checkpoints.add(str(record["checkpoint"]))
             successes = sum(bool(r["success"]) for r in records.values())
             out.counts[task, condition] = (successes, len(records))
@@ -380,6 +429,377 @@ def write_tables(results_dir: str, tasks: Sequence[str] = tuple(TASK_NAMES),
     return paths
 
 
+# ---------------------------------------------------------------------------
+# Fairness (Sec. IV-B): one episode -> reset-seed mapping per task, checked checkpoints
+# ---------------------------------------------------------------------------
+
+def mapping_path(results_dir: str, task: str) -> str:
+    return os.path.join(results_dir, task, "mapping.json")
+
+
+def rows_digest(rows: dict[int, int]) -> str:
+    """sha256 of a mapping's rows (episode -> reset seed), independent of key order and formatting."""
+    return hashlib.sha256(json.dumps(sorted(rows.items())).encode()).hexdigest()
+
+
+def manifest_seeds(data_dir: str, task: str, episodes: Sequence[int], preset: str) -> dict[int, int]:
+    """episode -> reset seed of the verified demos the manifest lists (Sec. IV-A: the eval oracle of
+    episode e is the demo recorded from e's own initialisation, so its seed IS the episode's reset)."""
+    manifest = oracle.load_manifest(data_dir, task)
+    rows = {e: manifest["episodes"].get(str(e)) or {} for e in episodes}
+    missing = [e for e, row in rows.items() if not (row.get("success") is True and row.get("verified") is True)]
+    if missing:
+        raise ValueError(f"{oracle.manifest_path(data_dir, task)}: no verified demo for evaluation episode(s) "
+                         f"{compact(missing)}; record them before training (the checkpoints carry the manifest's "
+                         f"hash) with `python sim_tasks.py --task {task} --episodes {compact(missing)} "
+                         f"--preset {preset} --out {data_dir}`")
+    return {e: int(row["seed"]) for e, row in rows.items()}
+
+
+def compact(episodes: Sequence[int]) -> str:
+    """[50, 51, 52, 60] -> '50-52,60' (the --episodes syntax)."""
+    parts, run = [], []
+    for e in sorted(episodes):
+        if run and e != run[-1] + 1:
+            parts.append(f"{run[0]}-{run[-1]}" if len(run) > 1 else f"{run[0]}")
+            run = []
+        run.append(e)
+    if run:
+        parts.append(f"{run[0]}-{run[-1]}" if len(run) > 1 else f"{run[0]}")
+    return ",".join(parts)
+
+
+def check_mapping(results_dir: str, data_dir: str, task: str, episodes: Sequence[int], preset: str) -> dict:
+    """Load (or write, on first use) results/<task>/mapping.json and check it against the manifest.
+
+    The mapping is the file every condition of a task evaluates from, so a
+    manifest that was re-recorded since (another seed for an episode) or a
+    hand-edited mapping is refused before any rollout. It grows when a new
+    selection adds episodes; rows once written never change. Returns
+    {'episodes': {e: seed}, 'sha256': ...} for the selected episodes' run.
+    """
+    path = mapping_path(results_dir, task)
+    rows: dict[int, int] = {}
+    if os.path.isfile(path):
+        try:
+            with open(path) as f:
+                stored = json.load(f)
+            rows = {int(e): int(s) for e, s in stored["episodes"].items()}
+        except (ValueError, KeyError, TypeError, AttributeError):
+            raise ValueError(f"{path}: not a mapping file (episodes, sha256); delete results/{task}/ to "
+                             "evaluate afresh") from None
+        if stored.get("task") != task or stored.get("sha256") != rows_digest(rows):
+            raise ValueError(f"{path}: edited (task or sha256 does not match its rows); restore it, or delete "
+                             f"results/{task}/ to evaluate afresh")
+    seeds = manifest_seeds(data_dir, task, sorted(set(rows) | set(episodes)), preset)
+    changed = {e: (s, seeds[e]) for e, s in rows.items() if seeds[e] != s}
+    if changed:
+        e, (was, now) = next(iter(changed.items()))
+        raise ValueError(f"{path}: episode {e} was evaluated from reset seed {was} but the manifest now says {now} "
+                         f"({len(changed)} episode(s) differ); the demos were re-recorded: restore them, or delete "
+                         f"results/{task}/ to evaluate afresh")
+    if set(episodes) - set(rows) or not os.path.isfile(path):
+        rows.update({e: seeds[e] for e in episodes})
+        mapping = {"task": task, "episodes": {str(e): s for e, s in sorted(rows.items())},
+                   "manifest_sha256": manifest_digest(data_dir, task), "sha256": rows_digest(rows)}
+        write_atomic(path, (json.dumps(mapping, indent=1) + "\n").encode())
+    return {"episodes": rows, "sha256": rows_digest(rows)}
+
+
+def manifest_digest(data_dir: str, task: str) -> str:
+    return oracle.file_sha256(oracle.manifest_path(data_dir, task))
+
+
+def check_sim(data_dir: str, task: str, sim: sim_tasks.SimConfig) -> dict:
+    """The manifest must have been recorded with the SimConfig and predicate the rollouts use (SPEC section 9)."""
+    manifest = oracle.load_manifest(data_dir, task)
+    predicate = sim_tasks.get_task(task).predicate_version
+    for key, want in (("sim_config", sim.to_dict()), ("predicate_version", predicate)):
+        if manifest.get(key) != want:
+            raise ValueError(f"{oracle.manifest_path(data_dir, task)}: demos recorded with a different {key} than "
+                             "this evaluation uses; evaluate with the --preset they were recorded for, or "
+                             "re-record them")
+    return manifest
+
+
+def checkpoint_path(runs: str, preset: str, task: str, condition: str) -> str:
+    return os.path.join(train.run_dir(runs, preset, task, CONDITION_ARMS[condition]), "final.pt")
+
+
+def check_checkpoint(path: str, condition: str, task: str, preset: str, sim: sim_tasks.SimConfig,
+                     manifest_sha: str) -> dict:
+    """The checkpoint the paper names for `condition` (Sec. IV-C), refused (one line) unless it is
+    of that arm, task and preset, trained on these demos, for these image sizes and cameras."""
+    ckpt = train.load_checkpoint(path, CONDITION_ARMS[condition], task, preset)
+    cfg = ckpt["preset_config"]
+    sizes = {"image_size": (tuple(cfg["image_size"]), tuple(sim.image_size)),
+             "tactile_size": (tuple(cfg["tactile_size"]), tuple(sim.tactile_config().size))}
+    for key, (trained, here) in sizes.items():
+        if trained != here:
+            raise ValueError(f"{path}: trained with {key} {trained}, the environment renders {here}; "
+                             "evaluate with the preset it was trained with")
+    cameras = tuple(sim_tasks.get_task(task).cameras)
+    if tuple(ckpt["act_config"]["cameras"]) != cameras:
+        raise ValueError(f"{path}: reads cameras {ckpt['act_config']['cameras']}, task {task} gives {list(cameras)}")
+    if ckpt["data"]["manifest_sha256"] != manifest_sha:
+        raise ValueError(f"{path}: trained on other demos (its manifest sha256 {ckpt['data']['manifest_sha256'][:12]} "
+                         f"differs from the data's {manifest_sha[:12]}); retrain it with `python train.py --arm "
+                         f"{CONDITION_ARMS[condition]} --task {task} --preset {preset}` or point --data at its demos")
+    return ckpt
+
+
+# ---------------------------------------------------------------------------
+# One rollout: the same loop for every condition
+# ---------------------------------------------------------------------------
+
+@dataclass
+class EncodedReference:
+    """The paired demo's frames encoded ONCE per rollout (Eq. 3; every weight is frozen at evaluation),
+    then gathered per policy call by Eq. 2 + Eq. 1, exactly the rows training would encode."""
+    reference: oracle.ReferenceTrajectory
+    streams: dict[str, torch.Tensor]          # 'H', 'L', 'R' -> (T, D)
+
+    @classmethod
+    @torch.no_grad()
+    def encode(cls, policy: act.ACTPolicy, reference: oracle.ReferenceTrajectory) -> "EncodedReference":
+        frames = {n: train.image_tensor(np.array(reference.frames[n]))[None]   # a writable copy of the read-only frames
+                  for n in policy.future.encoders.stream_names}
+        encoded = policy.future.encode_frames(frames)                       # (1, T, D) each
+        return cls(reference, {m: x[0] for m, x in encoded.items()})
+
+    def at(self, p: int) -> dict[str, torch.Tensor]:
+        """future_streams of policy call p: 'H','L','R' (1, N, D), 'phase' (1, N), 'mask' (1, N) bool."""
+        idx, phi, mask = self.reference.indices_at(p)                        # Eq. 2 then Eq. 1
+        valid = torch.from_numpy(mask)
+        out = {m: (x[torch.from_numpy(idx)] * valid[:, None])[None] for m, x in self.streams.items()}  # padding = 0, as in training
+        out["phase"], out["mask"] = torch.from_numpy(phi)[None], valid[None]
+        return out
+
+
+def future_inputs(condition: str, reference: EncodedReference | None, p: int) -> dict:
+    """The only per-condition difference in a rollout: what the future memory is given (Sec. IV-C)."""
+    if condition == "forced-zero":
+        return {"forced_zero": True}                  # the AFM checkpoint with every slot zeroed
+    if condition in ORACLE_CONDITIONS:
+        return {"future_streams": reference.at(p)}
+    return {}                                         # baseline: no future; Zero-Train: its own literal zeros
+
+
+@torch.no_grad()
+def policy_chunk(policy: act.ACTPolicy, obs: dict, stats: dict, future: dict) -> torch.Tensor:
+    """One policy call on one observation with training's preprocessing. -> (chunk, 8) normalised."""
+    qpos, images = train.preprocess(obs["qpos"][None], {n: obs["images"][n][None] for n in policy.cfg.streams},
+                                    stats)
+    return policy(qpos, images, **future)["a_hat"][0]
+
+
+@dataclass
+class Trace:
+    success: bool
+    steps: int                                 # policy calls made
+    actions: np.ndarray                        # (steps, 8) executed, un-normalised
+    frames: list[dict[str, np.ndarray]]        # observed images per call (+ the last), when captured
+
+
+def rollout(env: sim_tasks.Env, policy: act.ACTPolicy, stats: dict, condition: str, seed: int, horizon: int,
+            reference: EncodedReference | None = None, capture: bool = False) -> Trace:
+    """Reset to `seed`, then one policy call per control step until success (early stop) or `horizon`.
+
+    Every call predicts a chunk; the action executed is the temporal ensemble
+    of all chunks covering this call (weight exp(-0.01 * age), Sec. III-C),
+    mapped back to joint targets with the checkpoint's training statistics.
+    """
+    if tuple(env.cameras) != tuple(policy.cfg.cameras):
+        raise ValueError(f"camera contract: the policy reads {policy.cfg.cameras}, {env.task.name} gives {env.cameras}")
+    aggregate = act.ChunkAggregator.from_config(policy.cfg)
+    obs = env.reset(seed)
+    actions, frames = [], []
+    while not env.success() and env.calls < horizon:                 # the recorder's loop condition
+        if capture:
+            frames.append(obs["images"])
+        chunk = policy_chunk(policy, obs, stats, future_inputs(condition, reference, env.calls))
+        a = aggregate(chunk).numpy() * stats["action_std"] + stats["action_mean"]   # undo training's normalisation
+        actions.append(a.astype(np.float32))
+        obs = env.step(a)
+    if capture:
+        frames.append(obs["images"])
+    return Trace(env.success(), env.calls, np.array(actions, np.float32).reshape(-1, 8), frames)
+
+
+def gif_frame(images: dict[str, np.ndarray], cameras: Sequence[str], scale: int) -> Image.Image:
+    """Cameras at their size, then tac_left and tac_right upscaled (nearest) to the camera height."""
+    h = images[cameras[0]].shape[0]
+    views = [Image.fromarray(images[c]) for c in cameras]
+    for name in oracle.TACTILE_STREAMS:
+        tac = images[name]
+        views.append(Image.fromarray(tac).resize((round(h * tac.shape[1] / tac.shape[0]), h), Image.NEAREST))
+    canvas = Image.new("RGB", (sum(v.width for v in views), h))
+    x = 0
+    for v in views:
+        canvas.paste(v, (x, 0))
+        x += v.width
+    return canvas.resize((canvas.width * scale, h * scale), Image.NEAREST)
+
+
+def write_gif(path: str, frames: list[dict[str, np.ndarray]], cameras: Sequence[str], control_hz: int,
+              scale: int) -> None:
+    tiles = [gif_frame(f, cameras, scale) for f in frames]
+    out = io.BytesIO()
+    tiles[0].save(out, format="GIF", save_all=True, append_images=tiles[1:], duration=int(1000 / control_hz), loop=0)
+    write_atomic(path, out.getvalue())
+
+
+# ---------------------------------------------------------------------------
+# Worker processes: each rollout is one job; the parent is the only writer
+# ---------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class Job:
+    task: str
+    condition: str
+    episode: int
+    seed: int
+    checkpoint: str              # path
+    checkpoint_sha: str          # 12 hex, checked again when the worker loads it
+    mapping: str                 # 12 hex
+    horizon: int
+    data_dir: str
+    sim: dict                    # SimConfig.to_dict()
+    gif: str | None = None       # capture this rollout as an animated GIF
+    gif_scale: int = 3
+    record: bool = True          # False: a finished episode replayed only for its GIF
+
+
+_WORKER: dict = {"envs": {}, "policy": None}
+
+
+def init_worker() -> None:
+    torch.set_num_threads(1)     # one core per worker: rollouts run side by side, not threads inside one
+
+
+def file_sha12(path: str) -> str:
+    return oracle.file_sha256(path)[:12]
+
+
+def worker_policy(path: str, sha: str) -> tuple[act.ACTPolicy, dict]:
+    """The checkpoint's policy in eval mode (no dropout) and its statistics, cached for the next job."""
+    cached = _WORKER["policy"]
+    if cached is not None and cached[0] == (path, sha):
+        return cached[1], cached[2]
+    with open(path, "rb") as f:
+        data = f.read()
+    if hashlib.sha256(data).hexdigest()[:12] != sha:
+        raise ValueError(f"{path}: changed while evaluating (sha256 no longer {sha}); rerun evaluate.py")
+    ckpt = torch.load(io.BytesIO(data), map_location="cpu", weights_only=False)
+    policy = train.policy_from_checkpoint(ckpt).eval()
+    policy.requires_grad_(False)
+    stats = {k: np.asarray(v, np.float32) for k, v in ckpt["norm"].items()}
+    _WORKER["policy"] = ((path, sha), policy, stats)
+    return policy, stats
+
+
+def run_job(job: Job) -> tuple[Job, RolloutResult]:
+    """One rollout in a worker: same evaluator, preprocessing, statistics, aggregation, horizon for all."""
+    policy, stats = worker_policy(job.checkpoint, job.checkpoint_sha)
+    env = _WORKER["envs"].get(job.task)
+    if env is None:
+        env = _WORKER["envs"][job.task] = sim_tasks.make_env(job.task, sim_tasks.SimConfig.from_dict(job.sim))
+    t0 = time.perf_counter()
+    reference = None
+    if job.condition in ORACLE_CONDITIONS:   # the verified demo of this episode's own reset (Sec. IV-A)
+        ocfg = oracle.OracleConfig(n_future=policy.afm_cfg.n_future, frame_every=env.sim.frame_every)
+        reference = EncodedReference.encode(policy, oracle.load_reference(job.data_dir, job.task, job.episode,
+                                                                          job.seed, ocfg, policy.cfg.cameras))
+    trace = rollout(env, policy, stats, job.condition, job.seed, job.horizon, reference, capture=bool(job.gif))
+    seconds = time.perf_counter() - t0
+    if job.gif:
+        write_gif(job.gif, trace.frames, env.cameras, env.sim.control_hz, job.gif_scale)
+    return job, RolloutResult(episode=job.episode, seed=job.seed, success=trace.success, steps=trace.steps,
+                              seconds=round(seconds, 3), checkpoint=job.checkpoint_sha,
+                              predicate_version=env.task.predicate_version, condition=job.condition,
+                              mapping=job.mapping, horizon=job.horizon)
+
+
+# ---------------------------------------------------------------------------
+# The evaluation: checks first, then rollouts, then the tables
+# ---------------------------------------------------------------------------
+
+def plan_task(task: str, conditions: Sequence[str], episodes: Sequence[int], cfg: EvalConfig) -> list[Job]:
+    """Every check for one task, then one job per (condition, episode); finished ones get record=False."""
+    preset = train.PRESETS[cfg.preset]
+    sim = train.sim_config(preset)
+    check_sim(cfg.data, task, sim)
+    mapping = check_mapping(cfg.results, cfg.data, task, episodes, cfg.preset)
+    manifest_sha = manifest_digest(cfg.data, task)
+    horizon = min(sim_tasks.get_task(task).horizon, cfg.max_calls or sim_tasks.get_task(task).horizon)
+    jobs = []
+    for condition in conditions:
+        path = checkpoint_path(cfg.runs, cfg.preset, task, condition)
+        check_checkpoint(path, condition, task, cfg.preset, sim, manifest_sha)
+        sha = file_sha12(path)
+        results = results_path(cfg.results, task, condition)
+        done = read_results(results) if os.path.isfile(results) else {}
+        for e, record in done.items():
+            for key, want in (("seed", mapping["episodes"].get(e)), ("checkpoint", sha), ("horizon", horizon)):
+                if want is not None and record[key] != want:
+                    raise ValueError(f"{results}: episode {e} ran with {key} {record[key]!r}, this evaluation uses "
+                                     f"{want!r}; move the file away to re-evaluate {condition}")
+        jobs += [Job(task, condition, e, mapping["episodes"][e], path, sha, mapping["sha256"][:12], horizon,
+                     cfg.data, sim.to_dict(), record=e not in done) for e in episodes]
+    return jobs
+
+
+def run_jobs(jobs: list[Job], cfg: EvalConfig) -> list[tuple[Job, RolloutResult]]:
+    """Rollouts in `cfg.workers` spawned processes; the parent appends each finished one (single writer),
+    so an interruption loses at most the rollouts in flight."""
+    done: list[tuple[Job, RolloutResult]] = []
+    if not jobs:
+        return done
+    score: dict[str, list[int]] = {}
+    bar = tqdm(total=len(jobs), desc="rollouts", unit="rollout", dynamic_ncols=True)
+    with mp.get_context("spawn").Pool(min(cfg.workers, len(jobs)), initializer=init_worker) as pool:
+        for job, result in pool.imap_unordered(run_job, jobs):
+            if job.record:
+                append_result(results_path(cfg.results, job.task, job.condition), result)
+            done.append((job, result))
+            k, n = score.setdefault(job.condition, [0, 0])
+            score[job.condition] = [k + result.success, n + 1]
+            rates = " ".join(f"{c} {k}/{n}" for c, (k, n) in score.items())
+            bar.set_postfix_str(f"success {rates}; {result.seconds:.1f} s/rollout")
+            bar.update()
+    bar.close()
+    return done
+
+
+def evaluate(tasks: Sequence[str], conditions: Sequence[str], episodes: Sequence[int] | None,
+             cfg: EvalConfig, log=print) -> list[RolloutResult]:
+    """Run every missing rollout of tasks x conditions x episodes, append each line, regenerate the tables.
+
+    Everything is checked for every task before the first rollout starts, so
+    a bad checkpoint or mapping costs nothing. episodes=None: each task's
+    evaluation split (50-99). Returns the rollouts recorded now.
+    """
+    jobs = [j for task in tasks for j in plan_task(
+        task, conditions, list(train.split_episodes(task)["eval"] if episodes is None else episodes), cfg)]
+    if cfg.gif:   # the first episode of the first condition (replayed, not re-recorded, if already done)
+        jobs[0] = dataclasses.replace(jobs[0], gif=cfg.gif, gif_scale=cfg.gif_scale)
+    todo = [j for j in jobs if j.record or j.gif]
+    if cfg.max_calls:
+        log(f"horizon capped at {cfg.max_calls} policy calls (--max-calls; recorded in every line)")
+    log(f"{sum(j.record for j in jobs)} rollouts to run, {sum(not j.record for j in jobs)} already in "
+        f"{cfg.results} (skipped), {cfg.workers} worker(s)")
+    ran = run_jobs(todo, cfg)
+    for task, condition in dict.fromkeys((j.task, j.condition) for j, _ in ran):
+        mine = [r for j, r in ran if (j.task, j.condition) == (task, condition)]
+        seconds, calls = sum(r.seconds for r in mine), sum(r.steps for r in mine)
+        log(f"{task} {condition}: {sum(r.success for r in mine)}/{len(mine)} success, "
+            f"{seconds / len(mine):.2f} s/rollout, {1000 * seconds / max(1, calls):.1f} ms/policy call")
+    if cfg.gif:
+        log(f"wrote {cfg.gif} ({jobs[0].task} {jobs[0].condition} episode {jobs[0].episode})")
+    log("wrote " + ", ".join(write_tables(cfg.results)))
+    return [r for j, r in ran if j.record]
+
+
 def parse_tasks(text: str) -> list[str]:
     tasks = list(TASK_NAMES) if text == "all" else [t.strip() for t in text.split(",")]
     unknown = [t for t in tasks if t not in TASK_NAMES]
@@ -388,23 +808,52 @@ def parse_tasks(text: str) -> list[str]:
     return tasks
 
 
+def parse_conditions(text: str) -> list[str]:
+    conditions = [c.strip() for c in text.split(",")]
+    unknown = [c for c in conditions if c not in CONDITIONS]
+    if unknown or len(set(conditions)) != len(conditions):
+        raise ValueError(f"--conditions {text}: use distinct names from {', '.join(CONDITIONS)}")
+    return conditions
+
+
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--results", default="results", help="folder of <task>/<condition>.jsonl files")
-    parser.add_argument("--task", default="all", help="task name, comma list, or 'all' (rows of Table 1)")
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0],
+                                     formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    parser.add_argument("--task", default=None,
+                        help="task name, comma list, or 'all' (default: put_shelf; with --tables-only: all)")
+    parser.add_argument("--conditions", default=",".join(CONDITIONS), help="comma list of Table 1 conditions")
+    parser.add_argument("--episodes", default=None, help="evaluation episodes, e.g. 50-99 (default: the task's split)")
+    parser.add_argument("--preset", default=EvalConfig.preset, choices=sorted(train.PRESETS))
+    parser.add_argument("--data", default=EvalConfig.data, help="demo folder (manifest seeds, oracle frames)")
+    parser.add_argument("--runs", default=EvalConfig.runs, help="checkpoints: RUNS/<preset>/<task>/<arm>/final.pt")
+    parser.add_argument("--results", default=EvalConfig.results, help="folder of <task>/<condition>.jsonl files")
+    parser.add_argument("--workers", type=int, default=max(1, min(2, os.cpu_count() or 1)),
+                        help="rollout processes")
+    parser.add_argument("--max-calls", type=int, default=None,
+                        help="cap policy calls per rollout below the task's horizon (a recorded deviation)")
+    parser.add_argument("--gif", default=None, help="also write the first rollout as an animated GIF here")
     parser.add_argument("--tables-only", action="store_true",
                         help="regenerate Table 1, Table 2 and Fig. 3 from existing JSONL without rollouts")
     args = parser.parse_args(argv)
-    if not args.tables_only:
-        parser.error("this evaluate.py only regenerates tables so far: pass --tables-only")
     try:
-        paths = write_tables(args.results, parse_tasks(args.task))
+        if args.tables_only:
+            paths = write_tables(args.results, parse_tasks(args.task or "all"))
+            print(open(os.path.join(args.results, "table1.md")).read())
+            print("wrote " + ", ".join(paths))
+            return 0
+        for flag, value in (("--workers", args.workers), ("--max-calls", args.max_calls)):
+            if value is not None and value < 1:
+                raise ValueError(f"{flag} {value}: must be at least 1")
+        tasks = parse_tasks(args.task or "put_shelf")
+        for task in tasks:
+            sim_tasks.get_task(task)   # tasks the simulator does not build yet are refused before any work
+        cfg = EvalConfig(args.preset, args.data, args.runs, args.results, args.workers, args.max_calls, args.gif)
+        episodes = train.parse_episodes(args.episodes) if args.episodes else None
+        evaluate(tasks, parse_conditions(args.conditions), episodes, cfg)
+        print(open(os.path.join(args.results, "table1.md")).read())
     except (ValueError, FileNotFoundError) as err:
         print(f"evaluate.py: {err}", file=sys.stderr)
         return 2
-    markdown = open(os.path.join(args.results, "table1.md")).read()
-    print(markdown)
-    print("wrote " + ", ".join(paths))
     return 0
 
 

@@ -14,12 +14,13 @@ from evaluate import (RolloutResult, TableConfig, append_result, cell_text, perc
 
 
 def write_results(root, task: str, condition: str, successes: list[bool], first_episode=50, predicate="v1",
-                  seed_offset=1000) -> str:
+                  seed_offset=1000, horizon=250, as_condition=None) -> str:
     path = results_path(str(root), task, condition)
     for i, ok in enumerate(successes):
         e = first_episode + i
         append_result(path, RolloutResult(episode=e, seed=seed_offset + e, success=ok, steps=120, seconds=3.5,
-                                          checkpoint=f"sha-{task}-{condition}", predicate_version=predicate))
+                                          checkpoint=f"sha-{task}-{condition}", predicate_version=predicate,
+                                          condition=as_condition or condition, mapping="m" * 12, horizon=horizon))
     return path
 
 
@@ -112,6 +113,17 @@ def test_mismatched_mapping_or_predicate_refused(tmp_path):
         tally(str(tmp_path))
 
 
+def test_mismatched_horizon_or_misfiled_condition_refused(tmp_path):
+    write_results(tmp_path, "lift_can", "act", [True, True])
+    write_results(tmp_path, "lift_can", "oracle", [True, True], horizon=20)      # a --max-calls run beside a full one
+    with pytest.raises(ValueError, match=r"oracle\.jsonl: episode 50 ran with a horizon of 20 policy calls"):
+        tally(str(tmp_path))
+    os.remove(results_path(str(tmp_path), "lift_can", "oracle"))
+    write_results(tmp_path, "lift_can", "oracle", [True], as_condition="ifm")
+    with pytest.raises(ValueError, match="is a rollout of condition 'ifm', not 'oracle'"):
+        tally(str(tmp_path))
+
+
 def test_no_results_refused(tmp_path):
     with pytest.raises(FileNotFoundError, match="no results"):
         tally(str(tmp_path))
@@ -182,6 +194,7 @@ def test_outputs_written_with_footer_and_figure_size(tmp_path):
     for name in names[1:]:
         text = open(tmp_path / name).read()
         assert "not the paper's numbers" in text and digest in text and "predicate v1" in text
+        assert "horizon (policy calls) Put Shelf 250, Lift Can 250" in text
         assert "--tables-only --results" in text
     img = Image.open(tmp_path / "fig3_family.png")
     assert img.format == "PNG" and img.size == (640, 400)
@@ -205,5 +218,7 @@ def test_cli_tables_only(tmp_path, capsys):
     assert ev.main(["--tables-only", "--results", str(tmp_path), "--task", "lift_cam"]) == 2
     err = capsys.readouterr().err
     assert "--task lift_cam: unknown task" in err and err.count("\n") == 1
-    with pytest.raises(SystemExit):
-        ev.main(["--results", str(tmp_path)])
+    # without --tables-only it evaluates: no demos there, so a one-line refusal before any rollout
+    assert ev.main(["--results", str(tmp_path), "--data", str(tmp_path / "none"), "--task", "lift_can"]) == 2
+    err = capsys.readouterr().err
+    assert "no manifest for task 'lift_can'" in err and err.count("\n") == 1

@@ -1,0 +1,263 @@
+"""evaluate.py, rollout half: fairness checks, the shared rollout loop, workers, resume, GIF, refusals.
+
+One module-scoped bench records two REAL demos with the recorder (episode 0
+to train on, episode 50 to evaluate, at the smoke preset's image sizes),
+trains every arm one optimizer step, and is shared by every test here.
+"""
+from __future__ import annotations
+
+import json
+import os
+import shutil
+
+import numpy as np
+import pytest
+import torch
+from PIL import Image
+
+import evaluate as ev
+import oracle
+import sim_tasks
+import train
+from evaluate import CONDITIONS, EvalConfig
+
+TASK = "lift_bottle"
+SMOKE = train.PRESETS["smoke"]
+SIM = train.sim_config(SMOKE)
+TRAIN, EVAL = [0], [50]
+MAX_CALLS = 5   # the smoke horizon override: recorded in every line
+
+
+@pytest.fixture(scope="module")
+def bench(tmp_path_factory):
+    root = tmp_path_factory.mktemp("eval")
+    torch.set_num_threads(1)
+    data, runs = str(root / "data"), str(root / "runs")
+    sim_tasks.record(TASK, TRAIN + EVAL, data, SIM, workers=1)
+    for arm in train.ARMS:
+        train.train(arm, TASK, SMOKE, data, runs, steps=1, episodes=TRAIN, log=lambda *_: None)
+    return root, data, runs
+
+
+def config(bench, results: str, **kw) -> EvalConfig:
+    _, data, runs = bench
+    return EvalConfig(preset="smoke", data=data, runs=runs, results=results, **kw)
+
+
+def load_policy(bench, condition: str):
+    """A fresh (uncached) policy of the condition's checkpoint and its statistics."""
+    _, _, runs = bench
+    ckpt = train.load_checkpoint(ev.checkpoint_path(runs, "smoke", TASK, condition))
+    return train.policy_from_checkpoint(ckpt).eval(), {k: np.asarray(v, np.float32) for k, v in ckpt["norm"].items()}
+
+
+def reference(bench, policy, episode: int = 50):
+    _, data, _ = bench
+    seed = oracle.load_manifest(data, TASK)["episodes"][str(episode)]["seed"]
+    ref = oracle.load_reference(data, TASK, episode, seed, oracle.OracleConfig(n_future=policy.afm_cfg.n_future),
+                                policy.cfg.cameras)
+    return ref, seed
+
+
+# ---------------------------------------------------------------------------
+# End to end: every condition, one rollout each, through the worker pool
+# ---------------------------------------------------------------------------
+
+def test_smoke_end_to_end_then_rerun_skips(bench, tmp_path):
+    root, data, runs = bench
+    results, gif = str(tmp_path / "results"), str(tmp_path / "rollout.gif")
+    logs: list[str] = []
+    ran = ev.evaluate([TASK], list(CONDITIONS), EVAL, config(bench, results, workers=2, max_calls=MAX_CALLS, gif=gif),
+                      log=logs.append)
+    assert sorted(r.condition for r in ran) == sorted(CONDITIONS)
+    mapping = json.load(open(ev.mapping_path(results, TASK)))
+    seed = oracle.load_manifest(data, TASK)["episodes"]["50"]["seed"]
+    assert mapping["episodes"] == {"50": seed} and mapping["sha256"] == ev.rows_digest({50: seed})
+    for condition in CONDITIONS:
+        lines = [json.loads(ln) for ln in open(ev.results_path(results, TASK, condition))]
+        assert len(lines) == 1
+        line = lines[0]
+        ckpt = ev.checkpoint_path(runs, "smoke", TASK, condition)
+        assert line["checkpoint"] == oracle.file_sha256(ckpt)[:12]
+        assert (line["episode"], line["seed"], line["condition"], line["horizon"]) == (50, seed, condition, MAX_CALLS)
+        assert line["mapping"] == mapping["sha256"][:12]
+        assert line["predicate_version"] == sim_tasks.get_task(TASK).predicate_version
+        assert 1 <= line["steps"] <= MAX_CALLS and line["seconds"] > 0 and isinstance(line["success"], bool)
+    by_condition = {r.condition: r for r in ran}
+    assert by_condition["forced-zero"].checkpoint == by_condition["oracle"].checkpoint   # both load afm/final.pt
+    assert len({r.checkpoint for r in ran}) == 4
+    table = open(os.path.join(results, "table1.md")).read()
+    assert "| Lift Bottle |" in table and "horizon (policy calls) Lift Bottle 5" in table
+    assert any("s/rollout" in line and "ms/policy call" in line for line in logs)
+    img = Image.open(gif)                                 # head camera + two upscaled tactile views, x3
+    assert img.size == (3 * 3 * SMOKE.image_size[1], 3 * SMOKE.image_size[0])
+    assert img.n_frames == by_condition["act"].steps + 1
+
+    logs.clear()
+    assert ev.evaluate([TASK], list(CONDITIONS), EVAL, config(bench, results, max_calls=MAX_CALLS),
+                       log=logs.append) == []
+    assert any("0 rollouts to run, 5 already" in line for line in logs)
+    assert all(len(open(ev.results_path(results, TASK, c)).readlines()) == 1 for c in CONDITIONS)
+
+
+def test_finished_episode_from_another_checkpoint_or_horizon_refused(bench, tmp_path):
+    results = str(tmp_path / "results")
+    ev.check_mapping(results, bench[1], TASK, EVAL, "smoke")
+    record = ev.RolloutResult(episode=50, seed=50, success=False, steps=5, seconds=1.0, checkpoint="0123456789ab",
+                              predicate_version="1", condition="act", mapping="x" * 12, horizon=MAX_CALLS)
+    ev.append_result(ev.results_path(results, TASK, "act"), record)
+    with pytest.raises(ValueError, match=r"act\.jsonl: episode 50 ran with checkpoint '0123456789ab'"):
+        ev.plan_task(TASK, ["act"], EVAL, config(bench, results, max_calls=MAX_CALLS))
+    sha = oracle.file_sha256(ev.checkpoint_path(bench[2], "smoke", TASK, "act"))[:12]
+    os.remove(ev.results_path(results, TASK, "act"))
+    ev.append_result(ev.results_path(results, TASK, "act"), ev.RolloutResult(**{**record.__dict__, "checkpoint": sha}))
+    with pytest.raises(ValueError, match="ran with horizon 5, this evaluation uses 250"):
+        ev.plan_task(TASK, ["act"], EVAL, config(bench, results))
+    jobs = ev.plan_task(TASK, ["act", "oracle"], EVAL, config(bench, results, max_calls=MAX_CALLS))
+    assert [(j.condition, j.record) for j in jobs] == [("act", False), ("oracle", True)]   # done -> skipped
+
+
+# ---------------------------------------------------------------------------
+# The conditions differ only in what the future memory is given
+# ---------------------------------------------------------------------------
+
+def test_forced_zero_differs_from_oracle_only_through_the_slots(bench):
+    policy, stats = load_policy(bench, "oracle")
+    ref, seed = reference(bench, policy)
+    encoded = ev.EncodedReference.encode(policy, ref)
+    with sim_tasks.make_env(TASK, SIM) as env:
+        obs = env.reset(seed)
+
+    def chunk(condition: str, p: int = 3) -> torch.Tensor:
+        return ev.policy_chunk(policy, obs, stats, ev.future_inputs(condition, encoded, p))
+
+    with torch.no_grad():
+        policy.future.slot_gate.zero_()                   # gates closed: the oracle's slots are exactly zero
+        assert torch.equal(chunk("oracle"), chunk("forced-zero"))
+        policy.future.slot_gate.fill_(1.0)                # gates open: the oracle's slots reach the policy
+    assert (chunk("oracle") - chunk("forced-zero")).abs().max() > 1e-4
+    assert not torch.equal(chunk("oracle", p=0), chunk("oracle", p=40))   # Eq. 2: the window moves with p
+
+
+def test_frames_encoded_once_equal_the_training_path(bench):
+    """Gathering cached embeddings by indices_at(p) gives what encoding the window's images gives."""
+    policy, stats = load_policy(bench, "ifm")
+    with torch.no_grad():
+        policy.future.slot_gate.fill_(1.0)
+    ref, seed = reference(bench, policy)
+    encoded = ev.EncodedReference.encode(policy, ref)
+    with sim_tasks.make_env(TASK, SIM) as env:
+        obs = env.reset(seed)
+    for p in (0, 9, 2 * ref.n_frames + 5):                # start, middle, past the end (padded window)
+        window = ref.window(p)
+        future = {n: train.image_tensor(np.array(window[n]))[None] for n in policy.cfg.streams}
+        future |= {"phase": torch.from_numpy(window["phase"])[None], "mask": torch.from_numpy(window["mask"])[None]}
+        with torch.no_grad():
+            qpos, images = train.preprocess(obs["qpos"][None], {n: obs["images"][n][None] for n in policy.cfg.streams},
+                                            stats)
+            direct = policy(qpos, images, future=future)["a_hat"][0]
+        cached = ev.policy_chunk(policy, obs, stats, ev.future_inputs("ifm", encoded, p))
+        torch.testing.assert_close(cached, direct, rtol=1e-5, atol=1e-5)
+
+
+def test_rollout_is_deterministic_and_early_stop_uses_the_horizon(bench):
+    policy, stats = load_policy(bench, "act")
+    with sim_tasks.make_env(TASK, SIM) as env:
+        a = ev.rollout(env, policy, stats, "act", 50, horizon=4)
+        b = ev.rollout(env, policy, stats, "act", 50, horizon=4)
+        c = ev.rollout(env, policy, stats, "act", 51, horizon=4)
+    assert a.steps == 4 and not a.success and a.actions.shape == (4, 8)
+    np.testing.assert_array_equal(a.actions, b.actions)
+    assert not np.array_equal(a.actions, c.actions)     # another reset seed, another scene
+
+
+def test_camera_contract_refused(bench):
+    policy, stats = load_policy(bench, "act")
+    with sim_tasks.make_env("lift_can", SIM) as env:     # head + wrist cameras; the policy reads head only
+        with pytest.raises(ValueError, match="camera contract"):
+            ev.rollout(env, policy, stats, "act", 0, horizon=1)
+
+
+# ---------------------------------------------------------------------------
+# Refusals: checkpoints and mappings
+# ---------------------------------------------------------------------------
+
+def test_wrong_arm_task_preset_demos_or_sizes_refused(bench):
+    _, data, runs = bench
+    sha = ev.manifest_digest(data, TASK)
+    afm = ev.checkpoint_path(runs, "smoke", TASK, "oracle")
+    assert ev.check_checkpoint(afm, "forced-zero", TASK, "smoke", SIM, sha)["arm"] == "afm"
+    with pytest.raises(ValueError, match="checkpoint is for arm 'afm', not 'ifm'"):
+        ev.check_checkpoint(afm, "ifm", TASK, "smoke", SIM, sha)
+    with pytest.raises(ValueError, match="checkpoint is for task 'lift_bottle', not 'put_shelf'"):
+        ev.check_checkpoint(afm, "oracle", "put_shelf", "smoke", SIM, sha)
+    with pytest.raises(ValueError, match="checkpoint is for preset 'smoke', not 'cpu'"):
+        ev.check_checkpoint(afm, "oracle", TASK, "cpu", SIM, sha)
+    with pytest.raises(ValueError, match="trained on other demos"):
+        ev.check_checkpoint(afm, "oracle", TASK, "smoke", SIM, "0" * 64)
+    bigger = sim_tasks.SimConfig(image_size=(48, 48), tactile=SMOKE.tactile_size)
+    with pytest.raises(ValueError, match=r"trained with image_size \(32, 32\), the environment renders \(48, 48\)"):
+        ev.check_checkpoint(afm, "oracle", TASK, "smoke", bigger, sha)
+
+
+def test_cli_refuses_a_wrong_arm_checkpoint_in_one_line(bench, tmp_path, capsys):
+    _, data, runs = bench
+    wrong = str(tmp_path / "runs")
+    for condition, source in (("act", "act"), ("ifm", "oracle")):   # an AFM checkpoint where IFM's belongs
+        os.makedirs(os.path.dirname(ev.checkpoint_path(wrong, "smoke", TASK, condition)))
+        shutil.copy(ev.checkpoint_path(runs, "smoke", TASK, source), ev.checkpoint_path(wrong, "smoke", TASK, condition))
+    code = ev.main(["--task", TASK, "--conditions", "act,ifm", "--episodes", "50", "--preset", "smoke",
+                    "--data", data, "--runs", wrong, "--results", str(tmp_path / "results")])
+    err = capsys.readouterr().err
+    assert code == 2 and "checkpoint is for arm 'afm', not 'ifm'" in err and err.count("\n") == 1
+    assert not os.path.exists(ev.results_path(str(tmp_path / "results"), TASK, "act"))   # refused before any rollout
+    assert ev.main(["--task", TASK, "--conditions", "act,orcale", "--preset", "smoke", "--data", data]) == 2
+    assert "--conditions act,orcale" in capsys.readouterr().err
+
+
+def test_mismatched_mapping_refused(bench, tmp_path):
+    _, data, _ = bench
+    results = str(tmp_path / "results")
+    first = ev.check_mapping(results, data, TASK, EVAL, "smoke")
+    path = ev.mapping_path(results, TASK)
+    assert ev.check_mapping(results, data, TASK, EVAL, "smoke") == first      # checked, unchanged
+    stored = json.load(open(path))
+    edited = {**stored, "episodes": {"50": 7}}
+    open(path, "w").write(json.dumps(edited))
+    with pytest.raises(ValueError, match="mapping.json: edited"):
+        ev.check_mapping(results, data, TASK, EVAL, "smoke")
+    open(path, "w").write(json.dumps(stored))
+    # the demos were re-recorded from another seed: the manifest no longer matches the mapping
+    other = str(tmp_path / "data")
+    shutil.copytree(data, other)
+    manifest = json.load(open(oracle.manifest_path(other, TASK)))
+    manifest["episodes"]["50"]["seed"] = 1_000_050
+    open(oracle.manifest_path(other, TASK), "w").write(json.dumps(manifest))
+    with pytest.raises(ValueError, match="episode 50 was evaluated from reset seed 50 but the manifest now says 1000050"):
+        ev.check_mapping(results, other, TASK, EVAL, "smoke")
+    with pytest.raises(ValueError, match=r"no verified demo for evaluation episode\(s\) 51-53; record them"):
+        ev.check_mapping(results, data, TASK, [50, 51, 52, 53], "smoke")
+
+
+def test_demos_of_another_sim_config_refused(bench):
+    with pytest.raises(ValueError, match="different sim_config"):
+        ev.check_sim(bench[1], TASK, train.sim_config(train.PRESETS["cpu"]))
+
+
+# ---------------------------------------------------------------------------
+# GIF layout
+# ---------------------------------------------------------------------------
+
+def test_gif_frame_puts_cameras_beside_upscaled_tactile_views():
+    rng = np.random.default_rng(0)
+    images = {"cam_high": rng.integers(0, 256, (24, 40, 3), dtype=np.uint8),
+              "cam_wrist": rng.integers(0, 256, (24, 40, 3), dtype=np.uint8),
+              "tac_left": rng.integers(0, 256, (8, 8, 3), dtype=np.uint8),
+              "tac_right": rng.integers(0, 256, (8, 8, 3), dtype=np.uint8)}
+    frame = np.asarray(ev.gif_frame(images, ("cam_high", "cam_wrist"), scale=2))
+    assert frame.shape == (48, 2 * (40 + 40 + 24 + 24), 3)
+    np.testing.assert_array_equal(frame[::2, 0:80:2], images["cam_high"])
+    np.testing.assert_array_equal(frame[::2, 80:160:2], images["cam_wrist"])
+    # each tactile pixel becomes 3 x 3 (to the camera height), then 2 x 2: a 6 x 6 block
+    np.testing.assert_array_equal(frame[::6, 160:208:6], images["tac_left"])
+    np.testing.assert_array_equal(frame[::6, 208:256:6], images["tac_right"])

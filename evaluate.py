@@ -793,7 +793,8 @@ def evaluate(tasks: Sequence[str], conditions: Sequence[str], episodes: Sequence
         mine = [r for j, r in ran if (j.task, j.condition) == (task, condition)]
         seconds, calls = sum(r.seconds for r in mine), sum(r.steps for r in mine)
         log(f"{task} {condition}: {sum(r.success for r in mine)}/{len(mine)} success, "
-            f"{seconds / len(mine):.2f} s/rollout, {1000 * seconds / max(1, calls):.1f} ms/policy call")
+            f"{seconds / len(mine):.2f} s/rollout, {calls / len(mine):.0f} policy calls/rollout, "
+            f"{1000 * seconds / max(1, calls):.1f} ms/call (oracle encoding included)")
     if cfg.gif:
         log(f"wrote {cfg.gif} ({jobs[0].task} {jobs[0].condition} episode {jobs[0].episode})")
     log("wrote " + ", ".join(write_tables(cfg.results)))

@@ -13,7 +13,7 @@ import shutil
 import numpy as np
 import pytest
 import torch
-from PIL import Image
+from PIL import Image, ImageSequence
 
 import evaluate as ev
 import oracle
@@ -88,10 +88,11 @@ def test_smoke_end_to_end_then_rerun_skips(bench, tmp_path):
     assert len({r.checkpoint for r in ran}) == 4
     table = open(os.path.join(results, "table1.md")).read()
     assert "| Lift Bottle |" in table and "horizon (policy calls) Lift Bottle 5" in table
-    assert any("s/rollout" in line and "ms/policy call" in line for line in logs)
+    assert any(line.startswith(f"{TASK} oracle: ") and "s/rollout" in line for line in logs)
     img = Image.open(gif)                                 # head camera + two upscaled tactile views, x3
     assert img.size == (3 * 3 * SMOKE.image_size[1], 3 * SMOKE.image_size[0])
-    assert img.n_frames == by_condition["act"].steps + 1
+    # one frame per policy call plus the last observation, 100 ms each (Pillow merges repeated frames, adding times)
+    assert sum(f.info["duration"] for f in ImageSequence.Iterator(img)) == 100 * (by_condition["act"].steps + 1)
 
     logs.clear()
     assert ev.evaluate([TASK], list(CONDITIONS), EVAL, config(bench, results, max_calls=MAX_CALLS),

@@ -1,8 +1,12 @@
 """The seven contact-rich tasks in pybullet (the paper ran Isaac Sim; see README).
 
-One file holds the robot, the task framework (SimConfig, Env, the Task registry),
-reusable expert primitives, the task scenes with their success predicates and
-scripted experts, and the HDF5 demo recorder with replay verification.
+One file holds the robot, the task framework (SimConfig, Env with exact IK, the
+Task registry), scene building blocks (boxes, cylinders, box-union holes),
+reusable expert primitives (Cartesian moves, force-limited grasps, servoing a
+held object's tip), the seven task scenes with their success predicates and
+scripted experts (put_shelf, pull_out_key, lift_bottle, insert_hdmi,
+insert_hole, insert_tube, lift_can: the paper's order), and the HDF5 demo
+recorder with replay verification.
 
 Rates (CONTRACT.md): physics 240 Hz, policy 10 Hz (24 physics steps per policy
 call), one stored demo frame every 2 policy calls, so frame t is the
@@ -317,7 +321,7 @@ class Env:
             fov = HEAD_CAMERA["fov"]
         elif name == "cam_wrist":
             pos, orn = self.link_pose(PANDA_HAND_LINK)
-            rot = np.array(p.getMatrixFromQuaternion(orn)).reshape(3, 3)
+            rot = frame_axes(orn)
             eye = np.array(pos) + rot @ np.array(WRIST_CAMERA["offset"])
             view = p.computeViewMatrix(eye, eye + rot[:, 2] * WRIST_CAMERA["look"], rot[:, 0])
             fov = WRIST_CAMERA["fov"]
@@ -363,12 +367,18 @@ class Env:
 
     # -- kinematics on the shadow robot
     def ik(self, pos, orn, seed_q=None) -> np.ndarray:
-        """Joint targets (7,) that put the grasp target at pos/orn (quaternion).
+        """Joint targets (7,) that put the grasp target at pos/orn (quaternion), within IK_TOL.
 
-        One null-space solve (lists of length 9: pybullet silently ignores
-        length-7 lists) pulls toward the home posture, then two plain solves
-        from that solution bring the residual from millimetres to <0.01 mm
-        (SPEC section 4). Runs on the IK client, never on the simulated robot.
+        pybullet's solver alone is not exact: it stops at its 0.1 mm residual
+        threshold, and with the hand tilted (the pitched slot, the can turned
+        upright) its null-space solve leaves 1-5 mm that further plain solves
+        shrink by only ~40% each, more than a 2 mm clearance allows. So one
+        null-space solve (lists of length 9: pybullet silently ignores length-7
+        lists) picks the arm posture, pulled toward home, and damped
+        least-squares steps on the grasp-target Jacobian refine it to IK_TOL
+        (1e-5 m and rad, usually 1-3 steps), clamped to the joint limits; an
+        unreachable target returns the last iterate. Runs on the IK client,
+        never on the simulated robot.
         """
         c, r = self.ik_client, self.ik_robot
         q = list(self.last_action[:7] if seed_q is None else seed_q)
@@ -376,11 +386,18 @@ class Env:
         q = p.calculateInverseKinematics(r, PANDA_GRASP_LINK, pos, orn, lowerLimits=IK_LOWER, upperLimits=IK_UPPER,
                                          jointRanges=IK_RANGES, restPoses=IK_REST, maxNumIterations=100,
                                          physicsClientId=c)[:7]
-        for _ in range(2):
-            self._set_ik_joints(q)
-            q = p.calculateInverseKinematics(r, PANDA_GRASP_LINK, pos, orn, maxNumIterations=100,
-                                             physicsClientId=c)[:7]
-        return np.clip(np.array(q), IK_LOWER[:7], IK_UPPER[:7])
+        q = np.clip(np.array(q), IK_LOWER[:7], IK_UPPER[:7])
+        for _ in range(IK_MAX_STEPS):
+            cur_p, cur_o = self.fk(q)
+            err = np.concatenate([np.asarray(pos) - cur_p, rotation_error(cur_o, orn)])   # (6,) world frame
+            if np.abs(err).max() < IK_TOL:
+                break
+            lin, ang = p.calculateJacobian(r, PANDA_GRASP_LINK, [0.0, 0.0, 0.0], list(q) + [0.0, 0.0], [0.0] * 9,
+                                           [0.0] * 9, physicsClientId=c)
+            J = np.vstack([np.asarray(lin)[:, :7], np.asarray(ang)[:, :7]])   # (6, 7)
+            dq = J.T @ np.linalg.solve(J @ J.T + IK_DAMPING ** 2 * np.eye(6), err)
+            q = np.clip(q + dq, IK_LOWER[:7], IK_UPPER[:7])
+        return q
 
     def fk(self, q) -> tuple[np.ndarray, np.ndarray]:
         """Grasp-target pose of joint vector q (7,), computed on the IK client."""
@@ -397,9 +414,15 @@ IK_LOWER = [-2.9671, -1.8326, -2.9671, -3.1416, -2.9671, -0.0873, -2.9671, 0.0, 
 IK_UPPER = [2.9671, 1.8326, 2.9671, 0.0, 2.9671, 3.8223, 2.9671, 0.04, 0.04]
 IK_RANGES = [u - l for u, l in zip(IK_UPPER, IK_LOWER)]
 IK_REST = list(PANDA_HOME) + [0.02, 0.02]
+IK_TOL = 1e-5           # m and rad: 0.01 mm, well under the 0.8 mm HDMI clearance
+IK_DAMPING = 1e-3       # damped least squares: keeps steps bounded near singular postures
+IK_MAX_STEPS = 20
 
 
 # ----------------------------------------------------------------------------- scene building blocks
+
+Boxes = list[tuple[tuple[float, float, float], tuple[float, float, float]]]   # (centre, half extents) per box
+
 
 def add_box(env: Env, pos, half, rgba, mass: float = 0.0, orn=(0, 0, 0, 1), friction: float = 0.8) -> int:
     c = env.client
@@ -422,16 +445,70 @@ def add_cylinder(env: Env, pos, radius: float, height: float, rgba, mass: float,
     return body
 
 
+def add_compound(env: Env, boxes: Boxes, pos, orn, rgba, mass: float = 0.0, friction: float = 0.8) -> int:
+    """One rigid body made of boxes (centres in the body frame); static when mass is 0.
+
+    Holes, slots and the plug are unions of boxes: exact clearances, and a
+    static 4-box hole takes pegs down to 0.2 mm clearance (SPEC section 4).
+    """
+    c, n = env.client, len(boxes)
+    centres, halfs = [list(b[0]) for b in boxes], [list(b[1]) for b in boxes]
+    col = p.createCollisionShapeArray([p.GEOM_BOX] * n, halfExtents=halfs, collisionFramePositions=centres,
+                                      physicsClientId=c)
+    vis = p.createVisualShapeArray([p.GEOM_BOX] * n, halfExtents=halfs, visualFramePositions=centres,
+                                   rgbaColors=[list(rgba)] * n, physicsClientId=c)
+    body = p.createMultiBody(mass, col, vis, list(pos), list(orn), physicsClientId=c)
+    p.changeDynamics(body, -1, lateralFriction=friction, physicsClientId=c)
+    return body
+
+
+def hole_walls(side_x: float, side_y: float, depth: float, wall: float, floor: float) -> Boxes:
+    """Four walls (and a floor if > 0) around a side_x x side_y opening; mouth at z = 0, opening along +z."""
+    ox, oy = side_x / 2 + wall, side_y / 2 + wall            # outer half sizes
+    boxes = [((sx * (side_x + wall) / 2, 0.0, -depth / 2), (wall / 2, oy, depth / 2)) for sx in (1, -1)]
+    boxes += [((0.0, sy * (side_y + wall) / 2, -depth / 2), (side_x / 2, wall / 2, depth / 2)) for sy in (1, -1)]
+    if floor > 0:
+        boxes.append(((0.0, 0.0, -depth - floor / 2), (ox, oy, floor / 2)))
+    return boxes
+
+
+def add_hole(env: Env, mouth, orn, side_x: float, side_y: float, depth: float, wall: float, floor: float,
+             rgba) -> int:
+    """A static fixture whose frame is the centre of a rectangular hole's mouth (+z out of the opening)."""
+    return add_compound(env, hole_walls(side_x, side_y, depth, wall, floor), mouth, orn, rgba)
+
+
+def box_urdf_link(name: str, mass: float, boxes: Boxes, rgba) -> str:
+    """URDF <link> made of boxes, same shapes for collision and visual (for articulated bodies)."""
+    shapes = "".join(
+        f'<{kind}><origin xyz="{c[0]} {c[1]} {c[2]}"/><geometry><box size="{2 * h[0]} {2 * h[1]} {2 * h[2]}"/></geometry>'
+        + (f'<material name="{name}_m"><color rgba="{" ".join(map(str, rgba))}"/></material>' if kind == "visual" else "")
+        + f'</{kind}>' for c, h in boxes for kind in ("visual", "collision"))
+    inertia = max(mass, 1e-6) * 1e-4
+    return (f'<link name="{name}"><inertial><mass value="{mass}"/>'
+            f'<inertia ixx="{inertia}" iyy="{inertia}" izz="{inertia}" ixy="0" ixz="0" iyz="0"/></inertial>{shapes}</link>')
+
+
 def add_marker(env: Env, pos, radius: float, rgba) -> int:
     """A visual-only flat disc (no collision) marking a target on the table."""
     vis = p.createVisualShape(p.GEOM_CYLINDER, radius=radius, length=0.001, rgbaColor=rgba, physicsClientId=env.client)
     return p.createMultiBody(0, -1, vis, pos, physicsClientId=env.client)
 
 
+def frame_axes(orn) -> np.ndarray:
+    """(3, 3) rotation matrix of a quaternion; column i is the frame's axis i in the world."""
+    return np.array(p.getMatrixFromQuaternion(list(orn))).reshape(3, 3)
+
+
+def point_in_world(env: Env, body: int, local) -> np.ndarray:
+    """World position of a point given in a body's frame (a peg's tip, a plug's top)."""
+    pos, orn = env.body_pose(body)
+    return np.array(p.multiplyTransforms(pos, orn, list(local), (0, 0, 0, 1))[0])
+
+
 def axis_z(env: Env, body: int) -> np.ndarray:
     """World direction of a body's local z axis (a cylinder's axis)."""
-    orn = env.body_pose(body)[1]
-    return np.array(p.getMatrixFromQuaternion(orn)).reshape(3, 3)[:, 2]
+    return frame_axes(env.body_pose(body)[1])[:, 2]
 
 
 def tilt_deg(env: Env, body: int) -> float:
@@ -446,6 +523,12 @@ def quat(euler) -> np.ndarray:
 def top_down(yaw: float = 0.0) -> np.ndarray:
     """Hand pointing down, fingers closing along the world direction (sin yaw, -cos yaw, 0)."""
     return quat((math.pi, 0.0, yaw))
+
+
+def rotate_about(orn, axis, angle: float) -> np.ndarray:
+    """Quaternion `orn` rotated by `angle` about the world `axis`."""
+    r = p.getQuaternionFromAxisAngle(list(map(float, axis)), angle)
+    return np.array(p.multiplyTransforms((0, 0, 0), r, (0, 0, 0), orn)[1])
 
 
 def grasp_xy(xy, yaw: float, offset=(0.0, 0.0)) -> np.ndarray:
@@ -463,6 +546,23 @@ def grasp_xy(xy, yaw: float, offset=(0.0, 0.0)) -> np.ndarray:
 
 def action(q, width) -> np.ndarray:
     return np.array(list(q) + [width], np.float32)
+
+
+def rotation_error(q_from, q_to) -> np.ndarray:
+    """World-frame rotation vector (3,), axis * angle in rad, that turns q_from into q_to.
+
+    Computed in float64: pybullet's getDifferenceQuaternion works in float32,
+    and getAxisAngleFromQuaternion on its result cannot resolve angles under
+    ~7e-4 rad (it even reports a wrong axis there), too coarse for IK_TOL.
+    """
+    a, b = np.asarray(q_from, float), np.asarray(q_to, float)
+    va, vb = -a[:3], b[:3]                                    # q_to * conj(q_from), Hamilton, (x, y, z, w)
+    w = b[3] * a[3] - vb @ va
+    v = b[3] * va + a[3] * vb + np.cross(vb, va)
+    if w < 0:                                                 # the short way round
+        w, v = -w, -v
+    s = float(np.linalg.norm(v))
+    return np.zeros(3) if s == 0.0 else v * (2 * math.atan2(s, w) / s)
 
 
 def slerp(q0, q1, s: float) -> np.ndarray:
@@ -534,30 +634,91 @@ def lift(env: Env, dz: float, speed: float = 0.10) -> Iterator[np.ndarray]:
     yield from move_to(env, pos + np.array([0.0, 0.0, dz]), speed=speed)
 
 
-# ----------------------------------------------------------------------------- tasks
-
-BOTTLE_RGBA = (0.15, 0.35, 0.85, 1)
-
-
 def contact_with(env: Env, body: int, other: int) -> Callable[[Env], bool]:
+    """Stop condition: `body` touches `other`."""
     return lambda e: e.touching(body, other)
 
 
-def rotate_about(orn, axis, angle: float) -> np.ndarray:
-    """Quaternion `orn` rotated by `angle` about the world `axis`."""
-    r = p.getQuaternionFromAxisAngle(list(map(float, axis)), angle)
-    return np.array(p.multiplyTransforms((0, 0, 0), r, (0, 0, 0), orn)[1])
+def pressing(held: int, fixture: int, fmax: float) -> Callable[[Env], bool]:
+    """Stop condition: the held object pushes on the fixture with more than fmax newtons in total."""
+    def check(env: Env) -> bool:
+        pts = p.getContactPoints(held, fixture, physicsClientId=env.client)
+        return sum(pt[9] for pt in pts) > fmax
+    return check
 
 
-def box_urdf_link(name: str, mass: float, boxes, rgba) -> str:
-    """URDF <link> made of boxes [(xyz centre, size)], same shapes for collision and visual."""
-    shapes = "".join(
-        f'<{kind}><origin xyz="{c[0]} {c[1]} {c[2]}"/><geometry><box size="{d[0]} {d[1]} {d[2]}"/></geometry>'
-        + (f'<material name="{name}_m"><color rgba="{" ".join(map(str, rgba))}"/></material>' if kind == "visual" else "")
-        + f'</{kind}>' for c, d in boxes for kind in ("visual", "collision"))
-    inertia = max(mass, 1e-6) * 1e-4
-    return (f'<link name="{name}"><inertial><mass value="{mass}"/>'
-            f'<inertia ixx="{inertia}" iyy="{inertia}" izz="{inertia}" ixy="0" ixz="0" iyz="0"/></inertial>{shapes}</link>')
+# Held-object primitives (insertion): plan in the frame of the object in the
+# hand, measured after the grasp, because no grasp lands exactly on nominal.
+
+def held_offset(env: Env, body: int) -> tuple[tuple, tuple]:
+    """Pose (pos, quat) of a grasped body in the grasp-target frame, measured."""
+    ee_p, ee_o = env.link_pose()
+    inv_p, inv_o = p.invertTransform(list(ee_p), list(ee_o))
+    pos, orn = env.body_pose(body)
+    return p.multiplyTransforms(inv_p, inv_o, list(pos), list(orn))
+
+
+def grasp_pose_for(offset, pos, orn) -> tuple[np.ndarray, np.ndarray]:
+    """Grasp-target pose that puts the held body (at `offset` in the hand) at pos/orn."""
+    inv_p, inv_o = p.invertTransform(*offset)
+    ee_p, ee_o = p.multiplyTransforms(list(pos), list(orn), inv_p, inv_o)
+    return np.array(ee_p), np.array(ee_o)
+
+
+def aligned_orn(body_orn, axis_local, target_orn, symmetric: bool) -> np.ndarray:
+    """Target orientation of a held body whose axis_local must point along target_orn's z.
+
+    A body symmetric about that axis (a cylinder) is only tilted onto it, by
+    the smallest rotation, so the wrist does not spin for nothing; otherwise
+    (the HDMI plug) the full target orientation is wanted.
+    """
+    if not symmetric:
+        return np.asarray(target_orn, float)
+    a = frame_axes(body_orn) @ np.asarray(axis_local, float)
+    b = frame_axes(target_orn)[:, 2]
+    cross = np.cross(a, b)
+    if np.linalg.norm(cross) < 1e-9:
+        return np.asarray(body_orn, float)
+    return rotate_about(body_orn, cross / np.linalg.norm(cross), math.acos(float(np.clip(a @ b, -1.0, 1.0))))
+
+
+def servo_held(env: Env, body: int, tip_local, path, target_orn,
+               until: Callable[[Env], bool] | None = None) -> Iterator[np.ndarray]:
+    """Drive the held body's tip through `path` (one point per call), closing the loop on its measured pose.
+
+    Each call commands the last hand pose shifted by the tip's error to the
+    next path point, so the arm's lag and the grasp's offset from nominal are
+    both corrected: the tip tracks the path within ~0.2 mm, which
+    sub-millimetre clearances need. The hand is also turned by the body's
+    orientation error, with the lever arm of that turn about the tip
+    compensated. Stops early when until(env) turns true (the force limit:
+    the arm is position-controlled and stiff, so a jammed peg would
+    otherwise be crushed or twisted in the hand).
+    """
+    width = float(env.last_action[7])
+    for target in path:
+        cmd_p, cmd_o = env.fk(env.last_action[:7])
+        ee_p, _ = env.link_pose()
+        tip = point_in_world(env, body, tip_local)
+        turn = p.getDifferenceQuaternion(list(env.body_pose(body)[1]), list(target_orn))
+        lever = tip - ee_p
+        new_p = cmd_p + (np.asarray(target) - tip) + (lever - frame_axes(turn) @ lever)
+        new_o = p.multiplyTransforms((0, 0, 0), turn, (0, 0, 0), list(cmd_o))[1]
+        yield action(env.ik(new_p, new_o), width)
+        if until is not None and until(env):
+            return
+
+
+def line(start, end, step: float) -> list[np.ndarray]:
+    """Points from start (excluded) to end (included), at most `step` apart."""
+    start, end = np.asarray(start, float), np.asarray(end, float)
+    n = max(1, math.ceil(float(np.linalg.norm(end - start)) / step))
+    return [start + (end - start) * i / n for i in range(1, n + 1)]
+
+
+# ----------------------------------------------------------------------------- tasks
+
+BOTTLE_RGBA = (0.15, 0.35, 0.85, 1)
 
 
 @register
@@ -650,11 +811,11 @@ class PullOutKey(Task):
 
     def urdf(self) -> str:
         t, (bx, by, bz) = self.lock_top, self.bow_half
-        lock = box_urdf_link("lock", 0.0, [((0, 0, t / 2), (0.05, 0.05, t)), ((0, 0, t + 0.001), (0.008, 0.03, 0.002))],
+        lock = box_urdf_link("lock", 0.0, [((0, 0, t / 2), (0.025, 0.025, t / 2)), ((0, 0, t + 0.001), (0.004, 0.015, 0.001))],
                              (0.75, 0.6, 0.2, 1))
         rotor = ('<link name="rotor"><inertial><mass value="0.01"/>'
                  '<inertia ixx="1e-6" iyy="1e-6" izz="1e-6" ixy="0" ixz="0" iyz="0"/></inertial></link>')
-        key = box_urdf_link("key", 0.02, [((0, 0, -0.02), (0.016, 0.003, 0.04)), ((0, 0, 0.005 + bz), (2 * bx, 2 * by, 2 * bz))],
+        key = box_urdf_link("key", 0.02, [((0, 0, -0.02), (0.008, 0.0015, 0.02)), ((0, 0, 0.005 + bz), (bx, by, bz))],
                             (0.7, 0.7, 0.75, 1))
         joints = (f'<joint name="turn" type="revolute"><parent link="lock"/><child link="rotor"/>'
                   f'<origin xyz="0 0 {t}"/><axis xyz="0 0 1"/><limit lower="-1.2" upper="1.2" effort="10" velocity="5"/></joint>'
@@ -776,6 +937,265 @@ class LiftBottle(Task):
         yield from hold(env, 20)
 
 
+# Insertion tasks (UniVTAC Insert HDMI / Hole / Tube). Every fixture is a
+# static union of boxes around a rectangular opening, so the clearances are
+# exact: 2 mm (hole, tube) and 0.8 mm (HDMI) in total. A fixture's frame is
+# the centre of its mouth with +z out of the opening; predicates and the
+# expert work in that frame.
+
+def insertion_state(env: Env, body: int, tip_local, axis_local, mouth, hole_orn) -> tuple[float, float, float]:
+    """(depth, lateral, cos) of a body's leading point against a hole frame.
+
+    depth: how far the tip is past the mouth along the hole axis (m, > 0 inside);
+    lateral: distance of the tip from the hole axis (m);
+    cos: cosine between the body's insertion axis and the hole axis (1 = aligned).
+    """
+    R = frame_axes(hole_orn)
+    rel = point_in_world(env, body, tip_local) - np.asarray(mouth)
+    depth = -float(rel @ R[:, 2])
+    lateral = float(np.linalg.norm(rel - (rel @ R[:, 2]) * R[:, 2]))
+    body_axis = frame_axes(env.body_pose(body)[1]) @ np.asarray(axis_local, float)
+    return depth, lateral, float(body_axis @ R[:, 2])
+
+
+def held_slip(env: Env, body: int, top_local, grasp_depth: float) -> float:
+    """How far the object slid along its axis in the hand from the nominal grasp (m); inf when not held.
+
+    The grasp target sits grasp_depth below the object's top at the nominal
+    grasp; the slip is the change of that distance. Both fingers must touch
+    the object, otherwise it is not in the hand at all.
+    """
+    if len(env.finger_contacts(body)) < 2:
+        return math.inf
+    top = point_in_world(env, body, top_local)
+    ee, _ = env.link_pose()
+    axis = frame_axes(env.body_pose(body)[1])[:, 2]
+    return abs(float((top - ee) @ axis) - grasp_depth)
+
+
+class InsertionTask(Task):
+    """Pick a standing object, carry it over a hole, align it and push it in.
+
+    Subclasses build a scene dict with: held (body), fixture (body), mouth
+    (3,), hole_orn (quaternion, z out of the hole), grasp_yaw (rad). They set
+    the predicate's tolerances and the object geometry: tip_local (leading
+    point), top_local, axis_local (the insertion axis, in the body frame),
+    grasp_depth (grasp target below the top), symmetric (spin about the axis
+    does not matter).
+
+    The expert (contact-aware, reading simulator state like UniVTAC's scripted
+    experts): top-down approach, force-limited grasp until both fingers touch,
+    lift, measure the object's pose in the hand, move the tip over the mouth
+    with the axis aligned, servo the tip onto the axis, then push along the
+    axis with a force limit. If the tip stops short (a jam), it backs off,
+    re-servos and pushes again, at most `retries` times.
+    """
+    lateral_tol: float = 0.0             # predicate (m, m, cosine, m or None = no in-hand clause)
+    depth_min: float = 0.0
+    min_cos: float = 0.99
+    slip_tol: float | None = None
+    tip_local = (0.0, 0.0, 0.0)          # object geometry in its body frame
+    top_local = (0.0, 0.0, 0.0)
+    axis_local = (0.0, 0.0, 1.0)
+    grasp_depth = 0.035                  # the palm underside clears the top (SPEC section 4)
+    symmetric = True
+    insert_depth = 0.045                 # how far the expert pushes the tip past the mouth
+    hover = 0.006                        # tip stand-off above the mouth while servoing
+    push_speed = 0.03                    # m/s along the axis
+    push_force = 25.0                    # N: held-object/fixture contact force that ends a push
+    servo_calls = 3                      # corrective calls at the hover point before each push
+    retries = 2
+    aim_offset = 0.0                     # expert's aim error along the hole frame's x axis, m; tests perturb it
+
+    def tip_state(self, env: Env) -> tuple[float, float, float]:
+        """(depth, lateral, cos) of the held object's tip against the hole frame (insertion_state)."""
+        s = env.scene
+        return insertion_state(env, s["held"], self.tip_local, self.axis_local, s["mouth"], s["hole_orn"])
+
+    def success(self, env: Env) -> bool:
+        """Tip within lateral_tol of the hole axis, >= depth_min past the mouth, axis cos > min_cos, and,
+        where slip_tol is set, held by both fingers with less than slip_tol slip from the nominal grasp."""
+        s = env.scene
+        depth, lateral, cos = self.tip_state(env)
+        held = self.slip_tol is None or held_slip(env, s["held"], self.top_local, self.grasp_depth) < self.slip_tol
+        return bool(lateral < self.lateral_tol and depth >= self.depth_min and cos > self.min_cos and held)
+
+    def expert(self, env: Env) -> Iterator[np.ndarray]:
+        s = env.scene
+        body, fixture, mouth = s["held"], s["fixture"], np.asarray(s["mouth"])
+        R = frame_axes(s["hole_orn"])
+        axis = R[:, 2]
+        top = point_in_world(env, body, self.top_local)
+        down = top_down(s["grasp_yaw"])
+        g = np.array([*grasp_xy(top, s["grasp_yaw"], self.grasp_offset), top[2] - self.grasp_depth])
+        yield from move_to(env, g + (0.0, 0.0, 0.10), down, speed=0.3, width=PANDA_MAX_WIDTH)
+        yield from move_to(env, g, down, speed=0.1)
+        yield from grasp(env, body)
+        yield from lift(env, 0.12, speed=0.15)
+
+        offset = held_offset(env, body)
+        goal = aligned_orn(env.body_pose(body)[1], self.axis_local, s["hole_orn"], self.symmetric)
+        aim = mouth + self.aim_offset * R[:, 0]
+
+        def body_pose_with_tip_at(tip_target):
+            # the body frame sits at -tip_local from the tip, rotated by goal
+            return tip_target - frame_axes(goal) @ np.asarray(self.tip_local), goal
+
+        yield from move_to(env, *grasp_pose_for(offset, *body_pose_with_tip_at(aim + 0.05 * axis)), speed=0.3)
+        yield from move_to(env, *grasp_pose_for(offset, *body_pose_with_tip_at(aim + self.hover * axis)), speed=0.1)
+        above, inside = aim + self.hover * axis, aim - self.insert_depth * axis
+        step = self.push_speed / env.sim.control_hz
+        for _ in range(1 + self.retries):
+            yield from servo_held(env, body, self.tip_local, [above] * self.servo_calls, goal)
+            yield from servo_held(env, body, self.tip_local, line(above, inside, step), goal,
+                                  until=pressing(body, fixture, self.push_force))
+            yield from hold(env, 2)
+            depth, _, _ = self.tip_state(env)
+            if depth > self.insert_depth - 0.002:
+                break
+            yield from servo_held(env, body, self.tip_local, line(aim - depth * axis, above, step), goal)
+        yield from hold(env, 5)
+
+
+PEG_RGBA = (0.85, 0.35, 0.15, 1)
+FIXTURE_RGBA = (0.45, 0.47, 0.52, 1)
+
+
+@register
+class InsertHDMI(InsertionTask):
+    """Pick an HDMI-like plug from a loose holder and plug it into a tight port (UniVTAC Insert HDMI).
+
+    Plug: a 14 x 4.6 x 10 mm tip (HDMI type A) under a 22 x 10 x 35 mm
+    housing, 30 g, standing tip-down in a loose holder (4 mm clearance) at
+    x in [0.43, 0.47], y in [-0.17, -0.13], yaw in [-20, 20] degrees. Port:
+    14.8 x 5.4 mm, 12 mm deep (0.8 mm total clearance: a tight fit), its mouth
+    6 cm above the table at (0.55, 0.12) +- 5 mm in x and y (UniVTAC's
+    position noise), yaw 0, so the plug must also be turned to the port.
+
+    Success (predicate version 1), all at once:
+      - the plug tip's centre is within 5 mm of the port axis,
+      - it is at least 5 mm inside the port (full insertion is 10 mm: within 5 mm of fully home),
+      - the plug axis is within 8.1 degrees of vertical (cos > 0.99).
+    """
+    name = "insert_hdmi"
+    horizon = 150
+    predicate_text = "plug tip within 5 mm of the port axis, >= 5 mm deep (of 10), axis cos > 0.99"
+    tip, housing, mass = (0.014, 0.0046, 0.010), (0.022, 0.010, 0.035), 0.03
+    clearance, port_depth, holder_clearance = 0.0008, 0.012, 0.004
+    port_z, port_noise = 0.06, 0.005
+    lateral_tol, depth_min, min_cos, slip_tol = 0.005, 0.005, 0.99, None
+    tip_local = (0.0, 0.0, -0.010)     # body frame at the tip/housing junction
+    top_local = (0.0, 0.0, 0.035)
+    grasp_depth = 0.015                # the housing is short: the fingertips still end above its bottom
+    symmetric = False
+    insert_depth = 0.0098              # housing bottom just short of the port face: never crush the stop
+    push_speed = 0.02
+    push_force = 20.0
+
+    def build(self, env, rng):
+        mouth = np.array([0.55 + rng.uniform(-self.port_noise, self.port_noise),
+                          0.12 + rng.uniform(-self.port_noise, self.port_noise), self.port_z])
+        holder_xy = np.array([rng.uniform(0.43, 0.47), rng.uniform(-0.17, -0.13)])
+        yaw = math.radians(rng.uniform(-20.0, 20.0))
+        tx, ty, tz = self.tip
+        fixture = add_hole(env, mouth, (0, 0, 0, 1), tx + self.clearance, ty + self.clearance, self.port_depth,
+                           0.02, 0.004, (0.15, 0.15, 0.17, 1))
+        base_h = self.port_z - self.port_depth - 0.004
+        add_box(env, (mouth[0], mouth[1], base_h / 2), (0.04, 0.03, base_h / 2), FIXTURE_RGBA)
+        holder_depth, holder_floor = 0.012, 0.005
+        holder_orn = quat((0.0, 0.0, yaw))
+        add_hole(env, (*holder_xy, holder_depth + holder_floor), holder_orn, tx + self.holder_clearance,
+                 ty + self.holder_clearance, holder_depth, 0.008, holder_floor, (0.55, 0.42, 0.3, 1))
+        hx, hy, hz = self.housing
+        boxes = [((0.0, 0.0, -tz / 2), (tx / 2, ty / 2, tz / 2)), ((0.0, 0.0, hz / 2), (hx / 2, hy / 2, hz / 2))]
+        # the housing rests on the holder's rim, the tip hangs 2 mm above its floor
+        plug = add_compound(env, boxes, (*holder_xy, holder_depth + holder_floor + 0.0005), holder_orn,
+                            (0.08, 0.08, 0.09, 1), mass=self.mass)
+        return dict(held=plug, fixture=fixture, mouth=mouth, hole_orn=np.array([0.0, 0.0, 0.0, 1.0]),
+                    grasp_yaw=yaw)
+
+
+@register
+class InsertHole(InsertionTask):
+    """Pick a standing peg and insert it 4 cm deep into a square hole (UniVTAC Insert Hole).
+
+    Peg: cylinder, radius 12 mm, length 12 cm, 0.1 kg, standing at x in
+    [0.42, 0.48], y in [-0.18, -0.12]. Hole: 26 mm square (2 mm total
+    clearance), 6 cm deep, in a 12 x 12 cm block standing on the table, its
+    centre at x 0.55 +- 0.02, y 0.12 +- 0.03 (UniVTAC's noise: +-2 cm x, +-3 cm y).
+
+    Success (predicate version 1), all at once:
+      - the peg's lower end is within 1 cm of the hole axis,
+      - it is at least 4 cm below the hole's mouth,
+      - the peg axis is within 8.1 degrees of the hole axis (cos > 0.99),
+      - both fingers hold it and it slipped less than 4 cm along its axis from the
+        nominal grasp (grasp target 35 mm below the top).
+    """
+    name = "insert_hole"
+    horizon = 150
+    predicate_text = "peg end within 1 cm of the hole axis, >= 4 cm deep, axis cos > 0.99, held, slip < 4 cm"
+    radius, length, mass = 0.012, 0.12, 0.1
+    clearance, depth_hole, block = 0.002, 0.06, 0.12
+    lateral_tol, depth_min, min_cos, slip_tol = 0.01, 0.04, 0.99, 0.04
+    tip_local = (0.0, 0.0, -0.06)        # the cylinder's ends (body frame at its centre)
+    top_local = (0.0, 0.0, 0.06)
+    insert_depth = 0.05
+
+    def build(self, env, rng):
+        hole_xy = np.array([0.55 + rng.uniform(-0.02, 0.02), 0.12 + rng.uniform(-0.03, 0.03)])
+        peg_xy = np.array([rng.uniform(0.42, 0.48), rng.uniform(-0.18, -0.12)])
+        side = 2 * self.radius + self.clearance
+        wall = (self.block - side) / 2
+        mouth = np.array([*hole_xy, self.depth_hole])
+        fixture = add_hole(env, mouth, (0, 0, 0, 1), side, side, self.depth_hole, wall, 0.0, FIXTURE_RGBA)
+        peg = add_cylinder(env, (*peg_xy, self.length / 2), self.radius, self.length, PEG_RGBA, self.mass)
+        return dict(held=peg, fixture=fixture, mouth=mouth, hole_orn=np.array([0.0, 0.0, 0.0, 1.0]), grasp_yaw=0.0)
+
+
+@register
+class InsertTube(InsertionTask):
+    """Pick a standing tube and insert it 3 cm deep into a pitched slot (UniVTAC Insert Tube).
+
+    Tube: cylinder, radius 10 mm, length 12 cm, 0.08 kg, standing at x in
+    [0.42, 0.48], y in [-0.18, -0.12]. Slot: 22 mm square (2 mm total
+    clearance), 5 cm deep with a floor, its mouth 10 cm above the table at
+    x 0.55 +- 0.02, y 0.12 +- 0.02, its axis pitched toward the robot by a
+    random 15-30 degrees, so the hand must tilt to insert.
+
+    Success (predicate version 1), all at once:
+      - the tube's lower end is within 5 mm of the slot axis,
+      - it is at least 3 cm past the slot's mouth along the axis,
+      - the tube axis is within 8.1 degrees of the slot axis (cos > 0.99, "upright" in the slot),
+      - both fingers hold it and it slipped less than 3 cm along its axis from the
+        nominal grasp (grasp target 35 mm below the top).
+    Cameras: cam_high and cam_wrist.
+    """
+    name = "insert_tube"
+    cameras = ("cam_high", "cam_wrist")
+    horizon = 150
+    predicate_text = ("tube end within 5 mm of the pitched slot axis, >= 3 cm deep, axis cos > 0.99, held, "
+                      "slip < 3 cm")
+    radius, length, mass = 0.010, 0.12, 0.08
+    clearance, depth_slot, wall, mouth_z = 0.002, 0.05, 0.03, 0.10
+    pitch_range = (15.0, 30.0)           # degrees
+    lateral_tol, depth_min, min_cos, slip_tol = 0.005, 0.03, 0.99, 0.03
+    tip_local = (0.0, 0.0, -0.06)        # the cylinder's ends (body frame at its centre)
+    top_local = (0.0, 0.0, 0.06)
+    insert_depth = 0.04
+
+    def build(self, env, rng):
+        mouth = np.array([0.55 + rng.uniform(-0.02, 0.02), 0.12 + rng.uniform(-0.02, 0.02), self.mouth_z])
+        pitch = math.radians(rng.uniform(*self.pitch_range))
+        tube_xy = np.array([rng.uniform(0.42, 0.48), rng.uniform(-0.18, -0.12)])
+        hole_orn = quat((0.0, -pitch, 0.0))            # slot axis (-sin pitch, 0, cos pitch): leans toward the robot
+        side = 2 * self.radius + self.clearance
+        fixture = add_hole(env, mouth, hole_orn, side, side, self.depth_slot, self.wall, 0.01, FIXTURE_RGBA)
+        bottom = mouth - frame_axes(hole_orn)[:, 2] * (self.depth_slot + 0.01)
+        add_box(env, (bottom[0], bottom[1], bottom[2] / 2), (0.03, 0.03, bottom[2] / 2), FIXTURE_RGBA)
+        tube = add_cylinder(env, (*tube_xy, self.length / 2), self.radius, self.length, (0.2, 0.5, 0.85, 1),
+                            self.mass)
+        return dict(held=tube, fixture=fixture, mouth=mouth, hole_orn=hole_orn, grasp_yaw=0.0)
+
 
 @register
 class LiftCan(Task):
@@ -841,10 +1261,11 @@ class LiftCan(Task):
         yield from move_to(env, (held[0], held[1], self.height / 2 - 0.01), speed=0.02,
                            until=contact_with(env, can, env.table))
         yield from release(env, calls=4)
-        approach = np.array(p.getMatrixFromQuaternion(upright)).reshape(3, 3)[:, 2]
+        approach = frame_axes(upright)[:, 2]
         back, _ = env.fk(env.last_action[:7])
         yield from move_to(env, back - 0.06 * approach + (0.0, 0.0, 0.02), speed=0.08)
         yield from hold(env, 10)
+
 
 # ----------------------------------------------------------------------------- episodes
 

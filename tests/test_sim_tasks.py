@@ -1,7 +1,9 @@
-"""The task framework, the four pick/place/turn tasks, the recorder and replay verification.
+"""The task framework, the contract every one of the seven tasks keeps, the recorder and replay verification.
 
 Real pybullet physics and rendering throughout; headless runs (render=False)
-where images are not what is being tested, to keep the suite fast.
+where images are not what is being tested, to keep the suite fast. The
+insertion tasks' own checks (perturbations, predicates) are in
+test_insertion_tasks.py.
 """
 import copy
 import json
@@ -13,12 +15,13 @@ import pytest
 
 import sim_tasks as st
 
-MY_TASKS = ("put_shelf", "pull_out_key", "lift_bottle", "lift_can")
+ALL_TASKS = ("put_shelf", "pull_out_key", "lift_bottle", "insert_hdmi", "insert_hole", "insert_tube", "lift_can")
+TWO_CAMERA_TASKS = ("insert_tube", "lift_can")
 
 
 @pytest.fixture(scope="module")
 def envs():
-    made = {name: st.make_env(name) for name in MY_TASKS}
+    made = {name: st.make_env(name) for name in ALL_TASKS}
     yield made
     for env in made.values():
         env.close()
@@ -30,6 +33,10 @@ def hold_initial_joints(env):
         yield env.last_action.copy()
 
 
+def test_all_seven_tasks_are_registered_in_the_papers_order():
+    assert tuple(st.TASKS) == ALL_TASKS
+
+
 def test_unknown_task_is_a_one_line_error():
     with pytest.raises(ValueError) as err:
         st.make_env("insert_banana")
@@ -37,17 +44,17 @@ def test_unknown_task_is_a_one_line_error():
     assert "insert_banana" in msg and "put_shelf" in msg and "\n" not in msg
 
 
-@pytest.mark.parametrize("name", MY_TASKS)
+@pytest.mark.parametrize("name", ALL_TASKS)
 def test_task_builds_and_predicate_is_false_at_reset(envs, name):
     env = envs[name]
     obs = env.reset(0, render=False)
     assert obs["qpos"].shape == (8,) and obs["qpos"].dtype == np.float32
     assert not env.success()
-    assert env.cameras == (("cam_high", "cam_wrist") if name == "lift_can" else ("cam_high",))
+    assert env.cameras == (("cam_high", "cam_wrist") if name in TWO_CAMERA_TASKS else ("cam_high",))
     assert 0 < env.horizon <= 300
 
 
-@pytest.mark.parametrize("name", MY_TASKS)
+@pytest.mark.parametrize("name", ALL_TASKS)
 def test_expert_succeeds_on_two_fixed_seeds(envs, name):
     for seed in (0, 1):
         ep = st.run_expert(envs[name], seed, render=False)
@@ -57,7 +64,7 @@ def test_expert_succeeds_on_two_fixed_seeds(envs, name):
         np.testing.assert_array_equal(ep.action, ep.action_calls[::2])
 
 
-@pytest.mark.parametrize("name", MY_TASKS)
+@pytest.mark.parametrize("name", ALL_TASKS)
 def test_holding_the_initial_joints_fails(envs, name):
     env = envs[name]
     ep = st.run_expert(env, 0, render=False, policy=hold_initial_joints(env))
@@ -95,6 +102,26 @@ def test_replay_verification_accepts_the_demo_and_rejects_a_changed_one(envs):
     tampered.action_calls = ep.action_calls.copy()
     tampered.action_calls[:, 6] += 0.02                               # a slightly different wrist: other final state
     assert not st.verify("pull_out_key", env.sim, tampered)
+
+
+def test_ik_is_exact_with_the_hand_tilted(envs):
+    """pybullet's solver alone left 2-6 mm here (29 degrees of tilt from home); Env.ik refines to IK_TOL."""
+    env = envs["insert_tube"]
+    env.reset(0, render=False)
+    orn = st.quat((np.pi, -0.5, 0.0))                                 # hand tilted ~29 degrees off vertical
+    pos = np.array([0.52, 0.10, 0.20])
+    q = env.ik(pos, orn)                                               # from the home posture
+    got_p, got_o = env.fk(q)
+    assert np.linalg.norm(got_p - pos) < 2e-5 and abs(float(np.dot(got_o, orn))) > 1 - 1e-9
+    assert np.linalg.norm(st.rotation_error(got_o, orn)) < 2e-5
+
+
+def test_rotation_error_resolves_small_angles():
+    """pybullet's float32 axis-angle reads a 1e-4 rad turn as 0 or 7e-4 rad about a wrong axis."""
+    q0 = st.quat((0.3, -0.2, 1.1))
+    for axis, angle in (((0.0, 0.0, 1.0), 1e-4), ((0.6, 0.8, 0.0), 0.5), ((1.0, 0.0, 0.0), -2.0)):
+        got = st.rotation_error(q0, st.rotate_about(q0, axis, angle))
+        np.testing.assert_allclose(got, np.asarray(axis) * angle, atol=1e-6)
 
 
 def test_step_rejects_a_bad_action(envs):
@@ -163,7 +190,7 @@ def test_manifest_of_another_configuration_is_refused(tmp_path):
 def test_cli_list_and_episode_parsing(capsys):
     assert st.main(["--list"]) == 0
     printed = capsys.readouterr().out
-    assert all(name in printed for name in MY_TASKS)
+    assert all(name in printed for name in ALL_TASKS)
     assert st.parse_episodes("0-2,7") == [0, 1, 2, 7]
     with pytest.raises(ValueError, match="--episodes"):
         st.parse_episodes("a-b")

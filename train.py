@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import functools
 import dataclasses
 import hashlib
 import json
@@ -442,8 +443,9 @@ def batch_layout(preset: Preset, arm: str, world: int) -> tuple[int, int]:
 
 
 def train(arm: str, task: str, preset: Preset, data_dir: str, runs: str, seed: int = 0, steps: int | None = None,
-          resume: bool = False, episodes=None, log=print) -> str:
+          resume: bool = False, episodes=None, log=None) -> str:
     """Train one arm on one task (on `episodes`, default its training split); returns the final checkpoint path."""
+    log = log or functools.partial(print, flush=True)
     dd = init_dist() if not dist.is_initialized() else Dist(dist.get_rank(), dist.get_world_size())
     steps = steps or preset.steps(arm)
     out_dir = run_dir(runs, preset.name, task, arm)
@@ -593,8 +595,9 @@ def ensure_demos(task: str, preset: Preset, data_dir: str, episodes, workers: in
 def parse_args(argv=None) -> argparse.Namespace:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
                                  formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    ap.add_argument("--arm", required=True, choices=ARMS, help="act = UniVTAC-ACT* baseline; afm, ifm, zero-train")
-    ap.add_argument("--task", default="put_shelf", choices=TASK_NAMES)
+    ap.add_argument("--arm", required=True, choices=(*ARMS, "all"),
+                    help="act = UniVTAC-ACT* baseline; afm, ifm, zero-train; all = the four, baseline first")
+    ap.add_argument("--task", default="put_shelf", choices=(*TASK_NAMES, "all"))
     ap.add_argument("--preset", default="cpu", choices=sorted(PRESETS))
     ap.add_argument("--data", default="data", help="demo folder (data/<task>/episode_<e>.hdf5 + manifest.json)")
     ap.add_argument("--runs", default="runs", help="checkpoints and logs go to RUNS/<preset>/<task>/<arm>/")
@@ -607,28 +610,36 @@ def parse_args(argv=None) -> argparse.Namespace:
     return ap.parse_args(argv)
 
 
+def run_task(args: argparse.Namespace, preset: Preset, task: str, arms: tuple[str, ...]) -> None:
+    """Demos if missing, the baseline if an AFM-family arm needs it and it is missing, then each arm."""
+    torchrun = int(os.environ.get("WORLD_SIZE", "1")) > 1
+    episodes = parse_episodes(args.episodes) if args.episodes else list(split_episodes(task)["train"])
+    if not torchrun:
+        ensure_demos(task, preset, args.data, episodes, args.workers)
+    base = os.path.join(run_dir(args.runs, preset.name, task, "act"), "final.pt")
+    if "act" not in arms and not os.path.isfile(base):
+        if torchrun:
+            raise SystemExit(f"{base}: no baseline checkpoint; train it first (python train.py --arm act "
+                             f"--task {task} --preset {preset.name})")
+        print(f"no baseline checkpoint at {base}: training UniVTAC-ACT* (--arm act) first")
+        train("act", task, preset, args.data, args.runs, args.seed, episodes=episodes)
+    for arm in arms:
+        train(arm, task, preset, args.data, args.runs, args.seed, args.steps, args.resume, episodes)
+
+
 def main(argv=None) -> None:
     args = parse_args(argv)
     preset = PRESETS[args.preset]
     preset.validate()
     if args.steps is not None and args.steps < 1:
         raise SystemExit(f"--steps {args.steps}: must be >= 1")
-    torchrun = int(os.environ.get("WORLD_SIZE", "1")) > 1
     if int(os.environ.get("RANK", "0")) == 0:
         print(f"preset {preset.name}: deviations from the paper (field: paper -> here):")
         for name, (paper, here) in deviations(preset).items():
             print(f"  {name}: {paper} -> {here}" + (f"  ({WHY[name]})" if name in WHY else ""))
-    episodes = parse_episodes(args.episodes) if args.episodes else list(split_episodes(args.task)["train"])
-    if not torchrun:
-        ensure_demos(args.task, preset, args.data, episodes, args.workers)
-    base = os.path.join(run_dir(args.runs, preset.name, args.task, "act"), "final.pt")
-    if args.arm != "act" and not os.path.isfile(base):
-        if torchrun:
-            raise SystemExit(f"{base}: no baseline checkpoint; train it first (python train.py --arm act "
-                             f"--task {args.task} --preset {preset.name})")
-        print(f"no baseline checkpoint at {base}: training UniVTAC-ACT* (--arm act) first")
-        train("act", args.task, preset, args.data, args.runs, args.seed, episodes=episodes)
-    train(args.arm, args.task, preset, args.data, args.runs, args.seed, args.steps, args.resume, episodes)
+    arms = ARMS if args.arm == "all" else (args.arm,)
+    for task in TASK_NAMES if args.task == "all" else (args.task,):
+        run_task(args, preset, task, arms)
 
 
 if __name__ == "__main__":

@@ -527,7 +527,7 @@ def checkpoint_path(runs: str, preset: str, task: str, condition: str) -> str:
 
 
 def check_checkpoint(path: str, condition: str, task: str, preset: str, sim: sim_tasks.SimConfig,
-                     manifest_sha: str) -> dict:
+                     manifest: dict) -> dict:
     """The checkpoint the paper names for `condition` (Sec. IV-C), refused (one line) unless it is
     of that arm, task and preset, trained on these demos, for these image sizes and cameras."""
     ckpt = train.load_checkpoint(path, CONDITION_ARMS[condition], task, preset)
@@ -541,9 +541,10 @@ def check_checkpoint(path: str, condition: str, task: str, preset: str, sim: sim
     cameras = tuple(sim_tasks.get_task(task).cameras)
     if tuple(ckpt["act_config"]["cameras"]) != cameras:
         raise ValueError(f"{path}: reads cameras {ckpt['act_config']['cameras']}, task {task} gives {list(cameras)}")
-    if ckpt["data"]["manifest_sha256"] != manifest_sha:
-        raise ValueError(f"{path}: trained on other demos (its manifest sha256 {ckpt['data']['manifest_sha256'][:12]} "
-                         f"differs from the data's {manifest_sha[:12]}); retrain it with `python train.py --arm "
+    here = train.demos_digest(manifest, ckpt["data"]["train_episodes"])
+    if ckpt["data"]["demos_sha256"] != here:
+        raise ValueError(f"{path}: trained on other demos (its demos sha256 {ckpt['data']['demos_sha256'][:12]} "
+                         f"differs from the data's {here[:12]}); retrain it with `python train.py --arm "
                          f"{CONDITION_ARMS[condition]} --task {task} --preset {preset}` or point --data at its demos")
     return ckpt
 
@@ -730,12 +731,12 @@ def plan_task(task: str, conditions: Sequence[str], episodes: Sequence[int], cfg
     sim = train.sim_config(preset)
     check_sim(cfg.data, task, sim)
     mapping = check_mapping(cfg.results, cfg.data, task, episodes, cfg.preset)
-    manifest_sha = manifest_digest(cfg.data, task)
+    manifest = oracle.load_manifest(cfg.data, task)
     horizon = min(sim_tasks.get_task(task).horizon, cfg.max_calls or sim_tasks.get_task(task).horizon)
     jobs = []
     for condition in conditions:
         path = checkpoint_path(cfg.runs, cfg.preset, task, condition)
-        check_checkpoint(path, condition, task, cfg.preset, sim, manifest_sha)
+        check_checkpoint(path, condition, task, cfg.preset, sim, manifest)
         sha = file_sha12(path)
         results = results_path(cfg.results, task, condition)
         done = read_results(results) if os.path.isfile(results) else {}

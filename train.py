@@ -161,8 +161,21 @@ class Demo:
         return len(self.qpos)
 
 
+def demos_digest(manifest: dict, episodes) -> str:
+    """sha256 over the (episode, file sha256) rows of `episodes`: the demos a checkpoint was trained on.
+
+    Recording other episodes later (the evaluation oracles, say) leaves it unchanged.
+    """
+    try:
+        rows = [(int(e), manifest["episodes"][str(e)]["sha256"]) for e in sorted(episodes)]
+    except KeyError as err:
+        raise ValueError(f"manifest of {manifest.get('task')!r} has no demo for episode {err}; "
+                         + oracle.record_hint(manifest.get("task", "TASK"), str(err).strip("'"))) from None
+    return hashlib.sha256(json.dumps(rows).encode()).hexdigest()
+
+
 def load_demos(data_dir: str, task: str, episodes, preset: Preset) -> tuple[list[Demo], str]:
-    """Load the given episodes' verified demos; returns (demos, manifest sha256).
+    """Load the given episodes' verified demos; returns (demos, their `demos_digest`).
 
     The data's recorded SimConfig must match the preset's image sizes: demos,
     training and evaluation read one task configuration (SPEC section 9).
@@ -186,9 +199,7 @@ def load_demos(data_dir: str, task: str, episodes, preset: Preset) -> tuple[list
             raise ValueError(f"{path}: missing or differs from {mpath} (sha256); delete it and "
                              + oracle.record_hint(task, str(e)))
         demos.append(_read_demo(path, e))
-    with open(mpath, "rb") as f:
-        manifest_sha = hashlib.sha256(f.read()).hexdigest()
-    return demos, manifest_sha
+    return demos, demos_digest(manifest, episodes)
 
 
 def _tactile_size(sim: dict) -> list:
@@ -363,13 +374,13 @@ def atomic_save(obj: dict, path: str) -> None:
 
 
 def checkpoint_meta(arm: str, task: str, preset: Preset, step: int, model: act.ACTPolicy, norm: dict,
-                    manifest_sha: str, episodes) -> dict:
+                    demos_sha: str, episodes) -> dict:
     """What every checkpoint carries so evaluate.py can refuse a mismatched one."""
     return {"arm": arm, "task": task, "preset": preset.name, "preset_config": dataclasses.asdict(preset),
             "act_config": dataclasses.asdict(model.cfg),
             "afm_config": dataclasses.asdict(model.afm_cfg) if model.afm_cfg else None,
             "step": step, "norm": {k: v.tolist() for k, v in norm.items()},
-            "data": {"manifest_sha256": manifest_sha, "train_episodes": [int(e) for e in episodes]},
+            "data": {"demos_sha256": demos_sha, "train_episodes": [int(e) for e in episodes]},
             "code_version": code_version()}
 
 
@@ -451,7 +462,7 @@ def train(arm: str, task: str, preset: Preset, data_dir: str, runs: str, seed: i
     out_dir = run_dir(runs, preset.name, task, arm)
     os.makedirs(out_dir, exist_ok=True)
     episodes = list(split_episodes(task)["train"] if episodes is None else episodes)
-    demos, manifest_sha = load_demos(data_dir, task, episodes, preset)
+    demos, demos_sha = load_demos(data_dir, task, episodes, preset)
     norm = norm_stats(demos)
     torch.manual_seed(seed)
     if arm == "act":
@@ -459,8 +470,8 @@ def train(arm: str, task: str, preset: Preset, data_dir: str, runs: str, seed: i
     else:
         base_path = os.path.join(run_dir(runs, preset.name, task, "act"), "final.pt")
         base = load_checkpoint(base_path, "act", task, preset.name)
-        if base["data"]["manifest_sha256"] != manifest_sha:
-            raise ValueError(f"{base_path}: baseline was trained on other demos (manifest hash differs); "
+        if base["data"]["demos_sha256"] != demos_sha:
+            raise ValueError(f"{base_path}: baseline was trained on other demos (demos_sha256 differs); "
                              f"retrain it with `python train.py --arm act --task {task} --preset {preset.name}`")
         model = act.ACTPolicy.from_baseline(policy_from_checkpoint(base), arm, afm_config(preset, arm))
         norm = {k: np.asarray(v, np.float32) for k, v in base["norm"].items()}   # the baseline's statistics
@@ -519,12 +530,12 @@ def train(arm: str, task: str, preset: Preset, data_dir: str, runs: str, seed: i
             log(f"[{arm} {task}] step {done}/{steps} loss {total:.4f} grad {grad_norm:.3f} "
                 f"{record['sec_per_step']:.2f}s/step")
         if dd.main and (done % preset.ckpt_every == 0 or done == steps):
-            meta = checkpoint_meta(arm, task, preset, done, model, norm, manifest_sha, episodes)
+            meta = checkpoint_meta(arm, task, preset, done, model, norm, demos_sha, episodes)
             atomic_save(meta | {"model": model.state_dict(), "optimizer": optimizer.state_dict(),
                                 "scheduler": scheduler.state_dict()}, resume_path)
     final = os.path.join(out_dir, "final.pt")
     if dd.main:
-        meta = checkpoint_meta(arm, task, preset, steps, model, norm, manifest_sha, episodes)
+        meta = checkpoint_meta(arm, task, preset, steps, model, norm, demos_sha, episodes)
         atomic_save(meta | {"model": model.state_dict()}, final)
         log(f"[{arm} {task}] wrote {final}")
     if dd.world > 1:
@@ -614,8 +625,9 @@ def run_task(args: argparse.Namespace, preset: Preset, task: str, arms: tuple[st
     """Demos if missing, the baseline if an AFM-family arm needs it and it is missing, then each arm."""
     torchrun = int(os.environ.get("WORLD_SIZE", "1")) > 1
     episodes = parse_episodes(args.episodes) if args.episodes else list(split_episodes(task)["train"])
-    if not torchrun:
-        ensure_demos(task, preset, args.data, episodes, args.workers)
+    if not torchrun:   # the training split and the evaluation oracles, so evaluate.py finds its demos too
+        ensure_demos(task, preset, args.data, sorted(set(episodes) | set(split_episodes(task)["eval"])),
+                     args.workers)
     base = os.path.join(run_dir(args.runs, preset.name, task, "act"), "final.pt")
     if "act" not in arms and not os.path.isfile(base):
         if torchrun:

@@ -185,7 +185,7 @@ def test_camera_contract_refused(bench):
 
 def test_wrong_arm_task_preset_demos_or_sizes_refused(bench):
     _, data, runs = bench
-    sha = ev.manifest_digest(data, TASK)
+    sha = train.oracle.load_manifest(data, TASK)
     afm = ev.checkpoint_path(runs, "smoke", TASK, "oracle")
     assert ev.check_checkpoint(afm, "forced-zero", TASK, "smoke", SIM, sha)["arm"] == "afm"
     with pytest.raises(ValueError, match="checkpoint is for arm 'afm', not 'ifm'"):
@@ -194,8 +194,13 @@ def test_wrong_arm_task_preset_demos_or_sizes_refused(bench):
         ev.check_checkpoint(afm, "oracle", "put_shelf", "smoke", SIM, sha)
     with pytest.raises(ValueError, match="checkpoint is for preset 'smoke', not 'cpu'"):
         ev.check_checkpoint(afm, "oracle", TASK, "cpu", SIM, sha)
+    other = json.loads(json.dumps(sha))
+    other["episodes"][str(TRAIN[0])]["sha256"] = "0" * 64          # a re-recorded training demo
     with pytest.raises(ValueError, match="trained on other demos"):
-        ev.check_checkpoint(afm, "oracle", TASK, "smoke", SIM, "0" * 64)
+        ev.check_checkpoint(afm, "oracle", TASK, "smoke", SIM, other)
+    more = json.loads(json.dumps(sha))
+    more["episodes"]["99"] = dict(more["episodes"][str(TRAIN[0])], seed=99)   # a new eval demo is fine
+    assert ev.check_checkpoint(afm, "oracle", TASK, "smoke", SIM, more)["arm"] == "afm"
     bigger = sim_tasks.SimConfig(image_size=(48, 48), tactile=SMOKE.tactile_size)
     with pytest.raises(ValueError, match=r"trained with image_size \(32, 32\), the environment renders \(48, 48\)"):
         ev.check_checkpoint(afm, "oracle", TASK, "smoke", bigger, sha)

@@ -37,7 +37,7 @@ def test_baseline_checkpoint_carries_its_provenance(trained):
     data, runs, base = trained
     ckpt = train.load_checkpoint(base, "act", TASK, "smoke")
     assert ckpt["step"] == SMOKE.act_steps
-    assert ckpt["data"]["train_episodes"] == EPISODES and len(ckpt["data"]["manifest_sha256"]) == 64
+    assert ckpt["data"]["train_episodes"] == EPISODES and len(ckpt["data"]["demos_sha256"]) == 64
     assert ckpt["code_version"] == train.code_version()
     assert ckpt["act_config"]["hidden_dim"] == SMOKE.hidden and ckpt["preset_config"]["name"] == "smoke"
     # normalisation comes from the training split only: recompute it from the files

@@ -461,6 +461,10 @@ def train(arm: str, task: str, preset: Preset, data_dir: str, runs: str, seed: i
     steps = steps or preset.steps(arm)
     out_dir = run_dir(runs, preset.name, task, arm)
     os.makedirs(out_dir, exist_ok=True)
+    final = os.path.join(out_dir, "final.pt")
+    if resume and os.path.isfile(final) and load_checkpoint(final, arm, task, preset.name)["step"] == steps:
+        log(f"[{arm} {task}] {final} is already trained to step {steps}: nothing to resume")
+        return final
     episodes = list(split_episodes(task)["train"] if episodes is None else episodes)
     demos, demos_sha = load_demos(data_dir, task, episodes, preset)
     norm = norm_stats(demos)
@@ -533,7 +537,6 @@ def train(arm: str, task: str, preset: Preset, data_dir: str, runs: str, seed: i
             meta = checkpoint_meta(arm, task, preset, done, model, norm, demos_sha, episodes)
             atomic_save(meta | {"model": model.state_dict(), "optimizer": optimizer.state_dict(),
                                 "scheduler": scheduler.state_dict()}, resume_path)
-    final = os.path.join(out_dir, "final.pt")
     if dd.main:
         meta = checkpoint_meta(arm, task, preset, steps, model, norm, demos_sha, episodes)
         atomic_save(meta | {"model": model.state_dict()}, final)
@@ -634,7 +637,7 @@ def run_task(args: argparse.Namespace, preset: Preset, task: str, arms: tuple[st
             raise SystemExit(f"{base}: no baseline checkpoint; train it first (python train.py --arm act "
                              f"--task {task} --preset {preset.name})")
         print(f"no baseline checkpoint at {base}: training UniVTAC-ACT* (--arm act) first")
-        train("act", task, preset, args.data, args.runs, args.seed, episodes=episodes)
+        train("act", task, preset, args.data, args.runs, args.seed, resume=args.resume, episodes=episodes)
     for arm in arms:
         train(arm, task, preset, args.data, args.runs, args.seed, args.steps, args.resume, episodes)
 

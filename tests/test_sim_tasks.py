@@ -197,6 +197,23 @@ def test_cli_list_and_episode_parsing(capsys):
     assert st.main(["--task", "nope"]) == 2
 
 
+def test_cli_gif_of_an_insertion_expert(tmp_path):
+    """--gif: head camera beside the two tactile views (scaled to its height), one frame per stored frame."""
+    from PIL import Image
+    path = str(tmp_path / "hole.gif")
+    assert st.main(["--task", "insert_hole", "--episodes", "0", "--gif", path,
+                    "--image-size", "32", "32", "--tactile-size", "16", "16"]) == 0
+    with Image.open(path) as gif:
+        assert gif.size == (3 * 3 * 32, 3 * 32)                      # three 32x32 views, scaled 3x
+        shown_ms = 0
+        for i in range(gif.n_frames):                                 # Pillow merges repeated frames, adding durations
+            gif.seek(i)
+            shown_ms += gif.info["duration"]
+    with st.make_env("insert_hole") as env:
+        calls = len(st.run_expert(env, 0, render=False).action_calls)
+    assert shown_ms == 200 * -(-calls // 2)                           # 0.2 s per stored frame (2 calls at 10 Hz)
+
+
 def test_sim_config_round_trips_through_json():
     sim = st.SimConfig(image_size=(48, 64), tactile=(24, 24))
     d = json.loads(json.dumps(sim.to_dict()))

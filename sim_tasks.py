@@ -164,7 +164,7 @@ class Task:
     """
     name: str = ""
     cameras: tuple[str, ...] = ("cam_high",)
-    horizon: int = 300                    # policy calls
+    horizon: int = 150                    # policy calls (10 Hz): every task uses 150, 1.6-2.3x its expert
     predicate_version: str = "1"
     predicate_text: str = ""              # one line for --list and the README table
     grasp_offset: tuple[float, float] = (0.0, 0.0)   # expert's grasp error (hand x, finger axis), m; tests perturb it
@@ -305,6 +305,17 @@ class Env:
             obs["images"]["tac_left"] = left.render()
             obs["images"]["tac_right"] = right.render()
         return obs
+
+    def track_tactile(self) -> None:
+        """Advance the tactile sensors' contact-onset state without making images.
+
+        The markers' shear is measured from the call where contact began, so the
+        recorder calls this at the calls it does not store: the sensors then see
+        every call, as in a rollout, and a stored frame equals what a rollout
+        replaying the same actions renders at that call.
+        """
+        for sensor in self._tactile():
+            sensor.sense()
 
     def _tactile(self):
         if not self.tactile_sensors:
@@ -737,7 +748,7 @@ class PutShelf(Task):
       - no finger touches the bottle and it moves slower than 2 cm/s.
     """
     name = "put_shelf"
-    horizon = 250
+    horizon = 150
     predicate_text = "bottle within (x 0.02, y 0.01, z 0.01) of the compartment centre on the board, tilt < 15 deg, released, < 2 cm/s"
     radius, height, mass = 0.028, 0.13, 0.2
     board_z, depth, inner_half, wall_h = 0.05, 0.07, 0.048, 0.08
@@ -802,7 +813,7 @@ class PullOutKey(Task):
       - both fingers touch the key (the gripper still holds it).
     """
     name = "pull_out_key"
-    horizon = 250
+    horizon = 150
     predicate_text = "key pulled >= 3 cm (the lock releases only within 2 deg of the slot direction), both fingers on the key"
     lock_top, bow_half = 0.05, (0.015, 0.003, 0.015)
     unlock_deg, pull_goal, channel_depth = 2.0, 0.03, 0.003
@@ -891,7 +902,7 @@ class LiftBottle(Task):
       - no finger touches it and it moves slower than 2 cm/s (it stands by itself).
     """
     name = "lift_bottle"
-    horizon = 250
+    horizon = 150
     predicate_text = "bottle centre within 5 mm (xy) of the wall target, axis.z > 0.99, on the table (5 mm), released, < 2 cm/s"
     radius, height, mass = 0.028, 0.13, 0.2
     xy_tol, z_tol, min_cos, max_speed = 0.005, 0.005, 0.99, 0.02
@@ -1214,7 +1225,7 @@ class LiftCan(Task):
     """
     name = "lift_can"
     cameras = ("cam_high", "cam_wrist")
-    horizon = 250
+    horizon = 150
     predicate_text = "can axis |a.z| > 0.99, lower end within 5 mm of the table, released, < 2 cm/s"
     height, mass = 0.10, 0.12
     diameters = (0.04, 0.05, 0.06)
@@ -1305,7 +1316,10 @@ def run_expert(env: Env, seed: int, render: bool = True, policy: Iterator[np.nda
             for k, v in obs["images"].items():
                 images.setdefault(k, []).append(v)
         calls.append(a)
-        obs = env.step(a, render=render and (env.calls + 1) % fe == 0)
+        stored_next = (env.calls + 1) % fe == 0
+        obs = env.step(a, render=render and stored_next)
+        if render and not stored_next:
+            env.track_tactile()
     return Episode(env.task.name, int(seed), env.success(), np.array(qpos, np.float32).reshape(-1, 8),
                    {k: np.stack(v) for k, v in images.items()}, np.array(stored, np.float32).reshape(-1, 8),
                    np.array(calls, np.float32).reshape(-1, 8), env.state_vector())

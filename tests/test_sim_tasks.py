@@ -219,3 +219,22 @@ def test_sim_config_round_trips_through_json():
     d = json.loads(json.dumps(sim.to_dict()))
     assert st.SimConfig.from_dict(d).to_dict() == sim.to_dict()
     assert d["tactile"]["size"] == [24, 24] and sim.steps_per_call == 24
+
+
+@pytest.mark.parametrize("task,seed", [("insert_hdmi", 2), ("put_shelf", 0)])   # differed by 84 / 3 levels
+def test_recorded_frames_equal_what_a_rollout_renders(task, seed):
+    """Demos render every 2nd call, rollouts every call: the stored frames must still be identical
+    (the tactile markers' contact onset is tracked at every call in both)."""
+    env = st.make_env(task)
+    try:
+        ep = st.run_expert(env, seed=seed, render=True)
+        obs = env.reset(seed)
+        seen = {k: [v] for k, v in obs["images"].items()}
+        for a in ep.action_calls[:-1]:
+            for k, v in env.step(a, render=True)["images"].items():
+                seen[k].append(v)
+    finally:
+        env.close()
+    for name, frames in ep.images.items():
+        np.testing.assert_array_equal(np.stack(seen[name][::2]), frames, err_msg=name)
+    assert any(f.std() > 0 for f in ep.images["tac_left"][1:] - ep.images["tac_left"][0])   # contact was seen

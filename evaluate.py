@@ -850,7 +850,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         for task in tasks:
             sim_tasks.get_task(task)   # tasks the simulator does not build yet are refused before any work
         cfg = EvalConfig(args.preset, args.data, args.runs, args.results, args.workers, args.max_calls, args.gif)
-        episodes = train.parse_episodes(args.episodes) if args.episodes else None
+        episodes = sim_tasks.parse_episodes(args.episodes) if args.episodes else None
         evaluate(tasks, parse_conditions(args.conditions), episodes, cfg)
         print(open(os.path.join(args.results, "table1.md")).read())
     except (ValueError, FileNotFoundError) as err:

@@ -32,6 +32,7 @@ import numpy as np
 import pybullet as p
 import pybullet_data
 
+import oracle
 import tactile
 
 PANDA_ARM_JOINTS = tuple(range(7))   # revolute joints 0-6
@@ -1352,14 +1353,6 @@ def atomic_write(path: str, write: Callable[[str], None]) -> None:
             os.remove(tmp)
 
 
-def file_sha256(path: str) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
-
-
 def write_episode(path: str, ep: Episode, episode: int, sim: SimConfig, task: Task) -> None:
     """The ACT/UniVTAC layout of SPEC section 5 plus the attributes the oracle and audits check."""
     import h5py
@@ -1430,7 +1423,7 @@ def record_episode(task: str, episode: int, out_dir: str, sim: SimConfig, max_at
             path = os.path.join(out_dir, task, f"episode_{episode}.hdf5")
             write_episode(path, ep, episode, sim, env.task)
             row.update(seed=ep.seed, frames=len(ep.qpos), calls=len(ep.action_calls), success=True, verified=True,
-                       sha256=file_sha256(path), file=os.path.basename(path))
+                       sha256=oracle.file_sha256(path), file=os.path.basename(path))
             break
     return {"episode": episode, "row": row, "first_try": first_try, "seconds": time.perf_counter() - t0}
 
@@ -1473,7 +1466,7 @@ def is_finished(out_dir: str, task: str, row: dict | None) -> bool:
     if not row or not (row.get("success") and row.get("verified")):
         return False
     path = os.path.join(out_dir, task, row.get("file", ""))
-    return os.path.isfile(path) and file_sha256(path) == row.get("sha256")
+    return os.path.isfile(path) and oracle.file_sha256(path) == row.get("sha256")
 
 
 def record(task: str, episodes: list[int], out_dir: str, sim: SimConfig, workers: int = 2) -> dict:

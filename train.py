@@ -40,6 +40,7 @@ import torch.distributed as dist
 import act
 import afm
 import oracle
+import sim_tasks
 
 TASK_NAMES = ("put_shelf", "pull_out_key", "lift_bottle", "insert_hdmi", "insert_hole", "insert_tube", "lift_can")
 ARMS = ("act", "afm", "ifm", "zero-train")
@@ -575,26 +576,12 @@ def trim_log(path: str, step: int) -> None:
 
 # ----------------------------------------------------------------------------- the command
 
-def sim_config(preset: Preset):
-    import sim_tasks
+def sim_config(preset: Preset) -> sim_tasks.SimConfig:
     return sim_tasks.SimConfig(image_size=tuple(preset.image_size), tactile=tuple(preset.tactile_size))
-
-
-def parse_episodes(text: str) -> list[int]:
-    """'0-39' or '0,3,7' or '0-9,20' -> sorted episode list."""
-    out: set[int] = set()
-    try:
-        for part in text.split(","):
-            lo, _, hi = part.partition("-")
-            out.update(range(int(lo), int(hi or lo) + 1))
-    except ValueError:
-        raise ValueError(f"--episodes {text!r}: use ranges like 0-39 or lists like 0,3,7") from None
-    return sorted(out)
 
 
 def ensure_demos(task: str, preset: Preset, data_dir: str, episodes, workers: int, log=print) -> None:
     """Record whichever of `episodes` have no verified demo yet (the recorder skips finished ones)."""
-    import sim_tasks
     try:
         manifest = oracle.load_manifest(data_dir, task)
         have = {int(e) for e, row in manifest["episodes"].items() if row.get("success") and row.get("verified")}
@@ -627,7 +614,7 @@ def parse_args(argv=None) -> argparse.Namespace:
 def run_task(args: argparse.Namespace, preset: Preset, task: str, arms: tuple[str, ...]) -> None:
     """Demos if missing, the baseline if an AFM-family arm needs it and it is missing, then each arm."""
     torchrun = int(os.environ.get("WORLD_SIZE", "1")) > 1
-    episodes = parse_episodes(args.episodes) if args.episodes else list(split_episodes(task)["train"])
+    episodes = sim_tasks.parse_episodes(args.episodes) if args.episodes else list(split_episodes(task)["train"])
     if not torchrun:   # the training split and the evaluation oracles, so evaluate.py finds its demos too
         ensure_demos(task, preset, args.data, sorted(set(episodes) | set(split_episodes(task)["eval"])),
                      args.workers)

@@ -13,6 +13,7 @@ import shutil
 import numpy as np
 import pytest
 
+import oracle
 import sim_tasks as st
 
 ALL_TASKS = ("put_shelf", "pull_out_key", "lift_bottle", "insert_hdmi", "insert_hole", "insert_tube", "lift_can")
@@ -162,7 +163,7 @@ def test_recorder_writes_the_layout_resumes_and_refuses_truncated_files(tmp_path
         manifest = json.load(f)
     row = manifest["episodes"]["0"]
     assert row["seed"] == 0 and row["attempts"] == 1 and row["verified"] and row["frames"] == T
-    assert row["sha256"] == st.file_sha256(path) and row["calls"] == P
+    assert row["sha256"] == oracle.file_sha256(path) and row["calls"] == P
     assert not [n for n in os.listdir(os.path.dirname(path)) if n.endswith(".tmp")]
 
     again = st.record("lift_bottle", [0], out, sim, workers=1)       # finished episodes are skipped

@@ -129,9 +129,6 @@ def test_refusals_name_the_file(trained, tmp_path):
         train.load_demos(data, TASK, EPISODES, other)
     with pytest.raises(ValueError, match="episode 7 has no verified demo"):
         train.load_demos(data, TASK, [7], SMOKE)
-    with pytest.raises(ValueError, match="--episodes"):
-        train.parse_episodes("0-x")
-    assert train.parse_episodes("0-2,5") == [0, 1, 2, 5]
 
 
 def test_batches_are_keyed_by_step_and_split_across_processes():

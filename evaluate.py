@@ -450,8 +450,7 @@ def manifest_seeds(data_dir: str, task: str, episodes: Sequence[int], preset: st
     missing = [e for e, row in rows.items() if not (row.get("success") is True and row.get("verified") is True)]
     if missing:
         raise ValueError(f"{oracle.manifest_path(data_dir, task)}: no verified demo for evaluation episode(s) "
-                         f"{compact(missing)}; record them before training (the checkpoints carry the manifest's "
-                         f"hash) with `python sim_tasks.py --task {task} --episodes {compact(missing)} "
+                         f"{compact(missing)}; record them with `python sim_tasks.py --task {task} --episodes {compact(missing)} "
                          f"--preset {preset} --out {data_dir}`")
     return {e: int(row["seed"]) for e, row in rows.items()}
 
@@ -650,6 +649,30 @@ def write_gif(path: str, frames: list[dict[str, np.ndarray]], cameras: Sequence[
     write_atomic(path, out.getvalue())
 
 
+def reference_strip(reference: oracle.ReferenceTrajectory, cameras: Sequence[str], scale: int = 3,
+                    columns: int = 4) -> Image.Image:
+    """Fig. 2: one reference trajectory, `columns` frames taken at the centres of equal temporal
+    segments, left to right; each column is the camera view(s) beside tac_left and tac_right."""
+    T = reference.n_frames
+    times = [min(T - 1, int((k + 0.5) * T / columns)) for k in range(columns)]
+    tiles = [gif_frame({n: f[t] for n, f in reference.frames.items()}, cameras, scale) for t in times]
+    gap = 2 * scale
+    strip = Image.new("RGB", (sum(t.width for t in tiles) + gap * (columns - 1), tiles[0].height), "white")
+    for k, tile in enumerate(tiles):
+        strip.paste(tile, (k * (tile.width + gap), 0))
+    return strip
+
+
+def write_reference_strip(path: str, data_dir: str, task: str, episode: int, preset: str) -> None:
+    """Fig. 2 from a verified demo of `data_dir` (the oracle's own pairing checks apply)."""
+    seed = manifest_seeds(data_dir, task, [episode], preset)[episode]
+    cameras = tuple(sim_tasks.get_task(task).cameras)
+    reference = oracle.load_reference(data_dir, task, episode, seed, cameras=cameras)
+    out = io.BytesIO()
+    reference_strip(reference, cameras).save(out, format="PNG")
+    write_atomic(path, out.getvalue())
+
+
 # ---------------------------------------------------------------------------
 # Worker processes: each rollout is one job; the parent is the only writer
 # ---------------------------------------------------------------------------
@@ -834,6 +857,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--max-calls", type=int, default=None,
                         help="cap policy calls per rollout below the task's horizon (a recorded deviation)")
     parser.add_argument("--gif", default=None, help="also write the first rollout as an animated GIF here")
+    parser.add_argument("--fig2", default=None,
+                        help="write Fig. 2 (the reference strip of the first selected episode's demo) here and stop")
     parser.add_argument("--tables-only", action="store_true",
                         help="regenerate Table 1, Table 2 and Fig. 3 from existing JSONL without rollouts")
     args = parser.parse_args(argv)
@@ -849,6 +874,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         tasks = parse_tasks(args.task or "put_shelf")
         for task in tasks:
             sim_tasks.get_task(task)   # tasks the simulator does not build yet are refused before any work
+        if args.fig2:
+            episode = (sim_tasks.parse_episodes(args.episodes) if args.episodes
+                       else list(train.split_episodes(tasks[0])["eval"]))[0]
+            write_reference_strip(args.fig2, args.data, tasks[0], episode, args.preset)
+            print(f"wrote {args.fig2} ({tasks[0]}, episode {episode})")
+            return 0
         cfg = EvalConfig(args.preset, args.data, args.runs, args.results, args.workers, args.max_calls, args.gif)
         episodes = sim_tasks.parse_episodes(args.episodes) if args.episodes else None
         evaluate(tasks, parse_conditions(args.conditions), episodes, cfg)

@@ -267,3 +267,20 @@ def test_gif_frame_puts_cameras_beside_upscaled_tactile_views():
     # each tactile pixel becomes 3 x 3 (to the camera height), then 2 x 2: a 6 x 6 block
     np.testing.assert_array_equal(frame[::6, 160:208:6], images["tac_left"])
     np.testing.assert_array_equal(frame[::6, 208:256:6], images["tac_right"])
+
+
+def test_fig2_reference_strip_shows_four_segment_centres(bench, tmp_path):
+    _, data, _ = bench
+    path = str(tmp_path / "fig2.png")
+    assert ev.main(["--task", TASK, "--data", data, "--preset", "smoke", "--episodes", "50", "--fig2", path]) == 0
+    strip = np.asarray(Image.open(path).convert("RGB"))
+    seed = oracle.load_manifest(data, TASK)["episodes"]["50"]["seed"]
+    ref = oracle.load_reference(data, TASK, 50, seed, cameras=("cam_high",))
+    scale, T = 3, ref.n_frames
+    tile = ev.gif_frame({n: f[0] for n, f in ref.frames.items()}, ("cam_high",), scale)
+    assert strip.shape == (tile.height, 4 * tile.width + 3 * 2 * scale, 3)
+    for k in range(4):                                   # column k is the frame at the centre of segment k
+        t = min(T - 1, int((k + 0.5) * T / 4))
+        want = np.asarray(ev.gif_frame({n: f[t] for n, f in ref.frames.items()}, ("cam_high",), scale))
+        x = k * (tile.width + 2 * scale)
+        np.testing.assert_array_equal(strip[:, x:x + tile.width], want)

@@ -114,7 +114,7 @@ PRESETS: dict[str, Preset] = {
     "cpu": dataclasses.replace(
         PAPER, name="cpu", image_size=(64, 64), tactile_size=(32, 32), hidden=128, ff=512,
         train_future_encoders=False, act_steps=2000, act_batch=8, act_lr=1e-4, afm_steps=500,
-        micro_batch=16, lr=1e-4, diag_every=50, ckpt_every=100),
+        micro_batch=16, lr=1e-4, gate_lr=4e-3, diag_every=50, ckpt_every=100),
     # tests only: seconds per run
     "smoke": dataclasses.replace(
         PAPER, name="smoke", image_size=(32, 32), tactile_size=(32, 32), chunk=10, hidden=32, heads=2,
@@ -135,6 +135,7 @@ WHY = {  # printed beside each deviation when a run starts
     "afm_steps": "CPU budget",
     "micro_batch": "memory only: the effective batch is unchanged",
     "lr": "4x fewer steps than the paper",
+    "gate_lr": "4x fewer steps: lets the gates travel as far as in the paper's 2000 steps",
     "diag_every": "shorter run",
     "ckpt_every": "shorter run, resumable more often",
 }

@@ -615,10 +615,13 @@ def parse_args(argv=None) -> argparse.Namespace:
 def run_task(args: argparse.Namespace, preset: Preset, task: str, arms: tuple[str, ...]) -> None:
     """Demos if missing, the baseline if an AFM-family arm needs it and it is missing, then each arm."""
     torchrun = int(os.environ.get("WORLD_SIZE", "1")) > 1
-    episodes = sim_tasks.parse_episodes(args.episodes) if args.episodes else list(split_episodes(task)["train"])
-    if not torchrun:   # the training split and the evaluation oracles, so evaluate.py finds its demos too
-        ensure_demos(task, preset, args.data, sorted(set(episodes) | set(split_episodes(task)["eval"])),
-                     args.workers)
+    if args.episodes:
+        episodes = needed = sim_tasks.parse_episodes(args.episodes)
+    else:   # the training split and the evaluation oracles, so evaluate.py finds its demos too
+        episodes = list(split_episodes(task)["train"])
+        needed = sorted(set(episodes) | set(split_episodes(task)["eval"]))
+    if not torchrun:
+        ensure_demos(task, preset, args.data, needed, args.workers)
     base = os.path.join(run_dir(args.runs, preset.name, task, "act"), "final.pt")
     if "act" not in arms and not os.path.isfile(base):
         if torchrun:

@@ -112,7 +112,7 @@ def test_finished_episode_from_another_checkpoint_or_horizon_refused(bench, tmp_
     sha = oracle.file_sha256(ev.checkpoint_path(bench[2], "smoke", TASK, "act"))[:12]
     os.remove(ev.results_path(results, TASK, "act"))
     ev.append_result(ev.results_path(results, TASK, "act"), ev.RolloutResult(**{**record.__dict__, "checkpoint": sha}))
-    with pytest.raises(ValueError, match="ran with horizon 5, this evaluation uses 250"):
+    with pytest.raises(ValueError, match=f"ran with horizon 5, this evaluation uses {sim_tasks.get_task(TASK).horizon}"):
         ev.plan_task(TASK, ["act"], EVAL, config(bench, results))
     jobs = ev.plan_task(TASK, ["act", "oracle"], EVAL, config(bench, results, max_calls=MAX_CALLS))
     assert [(j.condition, j.record) for j in jobs] == [("act", False), ("oracle", True)]   # done -> skipped

@@ -42,9 +42,8 @@ import afm
 import oracle
 import sim_tasks
 
-TASK_NAMES = ("put_shelf", "pull_out_key", "lift_bottle", "insert_hdmi", "insert_hole", "insert_tube", "lift_can")
-ARMS = ("act", "afm", "ifm", "zero-train")
-TWO_CAMERA_TASKS = ("insert_tube", "lift_can")
+TASK_NAMES = tuple(sim_tasks.TASKS)   # registered in the paper's Table 1 row order
+ARMS = act.ARMS                        # act = UniVTAC-ACT*, then the AFM family
 
 
 def split_episodes(task: str) -> dict[str, range]:
@@ -312,8 +311,8 @@ def encode_demos(model: act.ACTPolicy, demos: list[Demo]) -> list[dict[str, torc
 # ----------------------------------------------------------------------------- model, optimiser, schedule
 
 def cameras_of(task: str) -> tuple[str, ...]:
-    """The camera contract (Sec. III-A): head + wrist for Insert Tube and Lift Can, head only elsewhere."""
-    return ("cam_high", "cam_wrist") if task in TWO_CAMERA_TASKS else ("cam_high",)
+    """The task's camera contract (Sec. III-A: head + wrist for Insert Tube and Lift Can, head elsewhere)."""
+    return tuple(sim_tasks.get_task(task).cameras)
 
 
 def act_config(preset: Preset, task: str) -> act.ACTConfig:

@@ -375,14 +375,15 @@ def atomic_save(obj: dict, path: str) -> None:
 
 
 def checkpoint_meta(arm: str, task: str, preset: Preset, step: int, model: act.ACTPolicy, norm: dict,
-                    demos_sha: str, episodes) -> dict:
-    """What every checkpoint carries so evaluate.py can refuse a mismatched one."""
+                    demos_sha: str, episodes, baseline_sha: str | None) -> dict:
+    """What every checkpoint carries so evaluate.py can refuse a mismatched one (and, for the AFM
+    family, the sha256 of the baseline checkpoint it was initialised from)."""
     return {"arm": arm, "task": task, "preset": preset.name, "preset_config": dataclasses.asdict(preset),
             "act_config": dataclasses.asdict(model.cfg),
             "afm_config": dataclasses.asdict(model.afm_cfg) if model.afm_cfg else None,
             "step": step, "norm": {k: v.tolist() for k, v in norm.items()},
             "data": {"demos_sha256": demos_sha, "train_episodes": [int(e) for e in episodes]},
-            "code_version": code_version()}
+            "baseline_sha256": baseline_sha, "code_version": code_version()}
 
 
 def load_checkpoint(path: str, arm: str | None = None, task: str | None = None, preset: str | None = None) -> dict:
@@ -463,9 +464,13 @@ def train(arm: str, task: str, preset: Preset, data_dir: str, runs: str, seed: i
     out_dir = run_dir(runs, preset.name, task, arm)
     os.makedirs(out_dir, exist_ok=True)
     final = os.path.join(out_dir, "final.pt")
-    if resume and os.path.isfile(final) and load_checkpoint(final, arm, task, preset.name)["step"] == steps:
-        log(f"[{arm} {task}] {final} is already trained to step {steps}: nothing to resume")
-        return final
+    base_path = os.path.join(run_dir(runs, preset.name, task, "act"), "final.pt")
+    baseline_sha = oracle.file_sha256(base_path) if arm != "act" and os.path.isfile(base_path) else None
+    if resume and os.path.isfile(final):
+        trained = load_checkpoint(final, arm, task, preset.name)
+        if trained["step"] == steps and trained.get("baseline_sha256") == baseline_sha:
+            log(f"[{arm} {task}] {final} is already trained to step {steps}: nothing to resume")
+            return final
     episodes = list(split_episodes(task)["train"] if episodes is None else episodes)
     demos, demos_sha = load_demos(data_dir, task, episodes, preset)
     norm = norm_stats(demos)
@@ -473,7 +478,6 @@ def train(arm: str, task: str, preset: Preset, data_dir: str, runs: str, seed: i
     if arm == "act":
         model = act.ACTPolicy(act_config(preset, task), "act")
     else:
-        base_path = os.path.join(run_dir(runs, preset.name, task, "act"), "final.pt")
         base = load_checkpoint(base_path, "act", task, preset.name)
         if base["data"]["demos_sha256"] != demos_sha:
             raise ValueError(f"{base_path}: baseline was trained on other demos (demos_sha256 differs); "
@@ -488,6 +492,9 @@ def train(arm: str, task: str, preset: Preset, data_dir: str, runs: str, seed: i
     resume_path = os.path.join(out_dir, "resume.pt")
     if resume and os.path.isfile(resume_path):
         state = load_checkpoint(resume_path, arm, task, preset.name)
+        if state.get("baseline_sha256") != baseline_sha:
+            raise ValueError(f"{resume_path}: started from another baseline checkpoint than {base_path}; "
+                             "delete it (or run without --resume) to train from the current baseline")
         model.load_state_dict(state["model"])
         optimizer.load_state_dict(state["optimizer"])
         scheduler.load_state_dict(state["scheduler"])
@@ -535,11 +542,11 @@ def train(arm: str, task: str, preset: Preset, data_dir: str, runs: str, seed: i
             log(f"[{arm} {task}] step {done}/{steps} loss {total:.4f} grad {grad_norm:.3f} "
                 f"{record['sec_per_step']:.2f}s/step")
         if dd.main and (done % preset.ckpt_every == 0 or done == steps):
-            meta = checkpoint_meta(arm, task, preset, done, model, norm, demos_sha, episodes)
+            meta = checkpoint_meta(arm, task, preset, done, model, norm, demos_sha, episodes, baseline_sha)
             atomic_save(meta | {"model": model.state_dict(), "optimizer": optimizer.state_dict(),
                                 "scheduler": scheduler.state_dict()}, resume_path)
     if dd.main:
-        meta = checkpoint_meta(arm, task, preset, steps, model, norm, demos_sha, episodes)
+        meta = checkpoint_meta(arm, task, preset, steps, model, norm, demos_sha, episodes, baseline_sha)
         atomic_save(meta | {"model": model.state_dict()}, final)
         log(f"[{arm} {task}] wrote {final}")
     if dd.world > 1:

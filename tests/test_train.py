@@ -51,6 +51,7 @@ def test_afm_family_trains_from_the_baseline_and_logs_diagnostics(trained):
     final = train.train("afm", TASK, SMOKE, data, runs, episodes=EPISODES, log=lambda *_: None)
     ckpt = train.load_checkpoint(final, "afm", TASK, "smoke")
     base_ckpt = train.load_checkpoint(base, "act")
+    assert ckpt["baseline_sha256"] == train.oracle.file_sha256(base) and base_ckpt["baseline_sha256"] is None
     # the frozen current encoders are exactly the baseline's after training
     for k, v in base_ckpt["model"].items():
         if k.startswith(("current_cams.", "current_tacs.", "state_proj.")):

@@ -29,9 +29,10 @@ import numpy as np
 TACTILE_STREAMS = ("tac_left", "tac_right")
 
 
-def record_hint(task: str, episodes: str = "E") -> str:
-    """The fix every refusal ends with: re-run the recorder for what is missing."""
-    return f"record it with `python sim_tasks.py --task {task} --episodes {episodes} --out DATA`"
+def record_hint(task: str, episodes: str = "E", preset: str | None = None) -> str:
+    """The fix every refusal ends with: re-run the recorder for what is missing (at the preset's image sizes)."""
+    flags = f" --preset {preset}" if preset else ""
+    return f"record it with `python sim_tasks.py --task {task} --episodes {episodes}{flags} --out DATA`"
 
 
 @dataclass(frozen=True)

@@ -88,8 +88,12 @@ def load_panda(client: int, base_pos=(0.0, 0.0, 0.0), lowpoly: bool = True) -> i
                               [1, 0, 0], [0, 0, 0], [0, 0, 0], physicsClientId=client)
     p.changeConstraint(gear, gearRatio=-1, erp=0.1, maxForce=50, physicsClientId=client)
     for link in PANDA_FINGER_JOINTS:
+        # contactProcessingThreshold 0: only penetrating contact points push. pybullet otherwise also
+        # solves points still open (positive distance): on the HDMI plug's flat housing they carried a
+        # finger's whole 20 N across a 0.03-0.09 mm gap, which the tactile depth camera rightly read as
+        # no contact (the right image stayed blank in 33 of 109 held calls)
         p.changeDynamics(robot, link, lateralFriction=PANDA_FINGER_FRICTION, frictionAnchor=True,
-                         physicsClientId=client)
+                         contactProcessingThreshold=0.0, physicsClientId=client)
     return robot
 
 
@@ -111,6 +115,12 @@ class SimConfig:
     lowpoly: bool = True                  # collision meshes as visuals: ~8x faster rendering, same kinematics
     arm_position_gain: float = 0.3        # pybullet POSITION_CONTROL gain of the arm joints
     settle_calls: int = 2                 # policy calls of physics (holding the home pose) inside reset
+
+    def __post_init__(self) -> None:
+        sizes = {"image_size": self.image_size, "tactile size": self.tactile_config().size}
+        for name, size in sizes.items():
+            if len(size) != 2 or min(size) < 1:
+                raise ValueError(f"SimConfig {name} {tuple(size)}: need two positive integers (H W), e.g. 64 64")
 
     @property
     def steps_per_call(self) -> int:
@@ -147,6 +157,7 @@ class SimConfig:
 # ----------------------------------------------------------------------------- task registry
 
 TASKS: dict[str, "Task"] = {}
+DWELL_CALLS = 10     # 1 s at 10 Hz: a success is a state that persists, not one instant of a passing motion
 
 
 def register(cls):
@@ -165,23 +176,32 @@ class Task:
     """
     name: str = ""
     cameras: tuple[str, ...] = ("cam_high",)
+    # cam_high, fixed (up = +z): above and behind the robot's left shoulder, ~40 deg down, fitted per task so
+    # every randomised start and goal and the gripper's path stay in frame at the largest scale (6-7 mm/px
+    # at 64x64); version 1 shared one camera from beyond the workspace, behind Lift Bottle's wall
+    head_camera: dict = {}
     horizon: int = 150                    # policy calls (10 Hz): every task uses 150, 1.6-2.3x its expert
-    predicate_version: str = "1"
+    dwell_calls: int = DWELL_CALLS        # the predicate must hold this many consecutive calls (1 s) to count
+    predicate_version: str = "2"
     predicate_text: str = ""              # one line for --list and the README table
     grasp_offset: tuple[float, float] = (0.0, 0.0)   # expert's grasp error (hand x, finger axis), m; tests perturb it
 
     def build(self, env: "Env", rng: np.random.Generator) -> dict:
         raise NotImplementedError
 
-    def success(self, env: "Env") -> bool:
+    def predicate(self, env: "Env") -> bool:
+        """The success condition at this instant; an episode succeeds once it has held dwell_calls calls."""
         raise NotImplementedError
+
+    def track(self, env: "Env") -> None:
+        """Update the episode's memory once per policy call (e.g. was the bottle ever lifted); default none."""
 
     def expert(self, env: "Env") -> Iterator[np.ndarray]:
         """Yield one (8,) action per policy call; may read simulator state."""
         raise NotImplementedError
 
     def on_physics_step(self, env: "Env") -> None:
-        """Task mechanics applied before every physics step (e.g. a lock); default none."""
+        """Task mechanics applied after every physics step (e.g. a lock), so no state outside them is ever seen."""
 
 
 def get_task(name: str) -> Task:
@@ -197,7 +217,7 @@ def make_env(task: str, sim: SimConfig | None = None) -> "Env":
 # ----------------------------------------------------------------------------- environment
 
 TABLE_TOP_Z = 0.0        # the table's top surface; the robot base stands on it
-HEAD_CAMERA = dict(eye=(0.90, 0.40, 0.55), target=(0.46, 0.0, 0.12), fov=40.0)
+FLOOR_Z = -0.75          # a floor under the table: a knocked-off object comes to rest instead of falling for ever
 WRIST_CAMERA = dict(offset=(0.06, 0.0, 0.0), look=0.20, fov=70.0)   # in the hand frame, looking along hand z
 
 
@@ -223,6 +243,7 @@ class Env:
         self.robot = -1
         self.scene: dict = {}
         self.calls = 0
+        self.streak = 0                   # consecutive calls (up to now) at which the task's predicate held
         self.last_action = np.zeros(8, np.float32)
         self.seed: int | None = None
         self.num_world_bodies = 0
@@ -234,6 +255,7 @@ class Env:
         p.setPhysicsEngineParameter(fixedTimeStep=1.0 / self.sim.physics_hz, physicsClientId=c)
         p.setGravity(0, 0, -9.81, physicsClientId=c)
         self.table = add_box(self, (0.5, 0.0, TABLE_TOP_Z - 0.02), (0.7, 0.6, 0.02), (0.82, 0.72, 0.58, 1), mass=0)
+        self.floor = add_box(self, (0.5, 0.0, FLOOR_Z - 0.01), (3.0, 3.0, 0.01), (0.35, 0.35, 0.38, 1), mass=0)
         self.robot = load_panda(c, lowpoly=self.sim.lowpoly)
         for j, q in zip(PANDA_ARM_JOINTS, PANDA_HOME):
             p.resetJointState(self.robot, j, q, physicsClientId=c)
@@ -243,7 +265,7 @@ class Env:
         self.scene = self.task.build(self, np.random.default_rng(self.seed))
         self.num_world_bodies = p.getNumBodies(physicsClientId=c)
         self.tactile_sensors = ()
-        self.calls = 0
+        self.calls = self.streak = 0
         self.last_action = np.array(list(PANDA_HOME) + [PANDA_MAX_WIDTH], np.float32)
         for _ in range(self.sim.settle_calls):
             self._apply(self.last_action)
@@ -269,6 +291,8 @@ class Env:
         self.last_action = a
         self._apply(a)
         self.calls += 1
+        self.task.track(self)
+        self.streak = self.streak + 1 if self.predicate() else 0
         return self.observe(render)
 
     def _apply(self, a: np.ndarray) -> None:
@@ -280,16 +304,21 @@ class Env:
         p.setJointMotorControlArray(r, PANDA_FINGER_JOINTS, p.POSITION_CONTROL, targetPositions=[half, half],
                                     forces=[PANDA_FINGER_FORCE] * 2, physicsClientId=c)
         for _ in range(self.sim.steps_per_call):
-            self.task.on_physics_step(self)
             p.stepSimulation(physicsClientId=c)
+            self.task.on_physics_step(self)
 
     @property
     def done(self) -> bool:
         """Early stop: success, or the horizon is used up."""
         return self.calls >= self.horizon or self.success()
 
+    def predicate(self) -> bool:
+        """The task's success condition now (one instant)."""
+        return bool(self.task.predicate(self))
+
     def success(self) -> bool:
-        return bool(self.task.success(self))
+        """Success: the predicate has held for the task's dwell_calls consecutive calls (recorder and evaluation alike)."""
+        return self.streak >= self.task.dwell_calls
 
     # -- observing
     def qpos(self) -> np.ndarray:
@@ -329,8 +358,9 @@ class Env:
         """(H, W, 3) uint8 from TinyRenderer; cam_high is fixed, cam_wrist rides on the hand."""
         h, w = self.sim.image_size
         if name == "cam_high":
-            view = p.computeViewMatrix(HEAD_CAMERA["eye"], HEAD_CAMERA["target"], (0, 0, 1))
-            fov = HEAD_CAMERA["fov"]
+            cam = self.task.head_camera
+            view = p.computeViewMatrix(cam["eye"], cam["target"], (0, 0, 1))
+            fov = cam["fov"]
         elif name == "cam_wrist":
             pos, orn = self.link_pose(PANDA_HAND_LINK)
             rot = frame_axes(orn)
@@ -364,6 +394,10 @@ class Env:
 
     def touching(self, a: int, b: int) -> bool:
         return len(p.getContactPoints(a, b, physicsClientId=self.client)) > 0
+
+    def released(self, body: int) -> bool:
+        """No robot link touches `body` (fingers, hand or arm): it stands by itself."""
+        return not self.touching(self.robot, body)
 
     def state_vector(self) -> np.ndarray:
         """Every body's base pose and velocity plus all joint states: equal vectors mean equal worlds."""
@@ -636,6 +670,16 @@ def grasp(env: Env, body: int, close_speed: float = 0.08, squeeze: float = 0.012
     yield from hold(env, settle_calls, width=max(0.0, float(env.qpos()[7]) - squeeze))
 
 
+def hold_still(env: Env) -> Iterator[np.ndarray]:
+    """Keep the last target until the episode ends: an expert's last move, so its demo shows the success persist.
+
+    The recorder stops at success (the predicate held for the dwell) or the
+    horizon, so the calls after the release and retreat are part of the demo.
+    """
+    while True:
+        yield env.last_action.copy()
+
+
 def release(env: Env, width: float = PANDA_MAX_WIDTH, calls: int = 4) -> Iterator[np.ndarray]:
     yield from hold(env, calls, width=width)
 
@@ -742,15 +786,18 @@ class PutShelf(Task):
     bottle (radius 0.028, height 0.13, 0.2 kg) starts at x in [0.38, 0.45],
     y in [-0.12, 0.12].
 
-    Success (predicate version 1), all at once, relative to the place target
-    (the compartment centre on the board):
+    Success (predicate version 2), all at once and for 1 s (dwell_calls) in a
+    row, relative to the place target (the compartment centre on the board):
       - |dy| < 0.01 (lateral), |dx| < 0.02 (depth), |dz| < 0.01 (standing on the board),
       - tilt under 15 degrees,
-      - no finger touches the bottle and it moves slower than 2 cm/s.
+      - released: no robot link touches the bottle, and it moves slower than 2 cm/s.
+    Version 1 judged one instant and "released" by the two finger links only.
     """
     name = "put_shelf"
+    head_camera = dict(eye=(-0.150, 0.558, 0.848), target=(0.478, 0.031, 0.160), fov=25.0)
     horizon = 150
-    predicate_text = "bottle within (x 0.02, y 0.01, z 0.01) of the compartment centre on the board, tilt < 15 deg, released, < 2 cm/s"
+    predicate_text = ("bottle within (x 0.02, y 0.01, z 0.01) of the compartment centre on the board, tilt < 15 deg, "
+                      "released (no robot link), < 2 cm/s; for 1 s")
     radius, height, mass = 0.028, 0.13, 0.2
     board_z, depth, inner_half, wall_h = 0.05, 0.07, 0.048, 0.08
     tol, max_tilt, max_speed = np.array([0.02, 0.01, 0.01]), 15.0, 0.02
@@ -767,12 +814,12 @@ class PutShelf(Task):
         bottle = add_cylinder(env, (*start, self.height / 2), self.radius, self.height, BOTTLE_RGBA, self.mass)
         return dict(bottle=bottle, board=board, target=np.array([xs, ys, bz + self.height / 2]))
 
-    def success(self, env):
+    def predicate(self, env):
         s = env.scene
         pos, _ = env.body_pose(s["bottle"])
         return bool(np.all(np.abs(pos - s["target"]) < self.tol)
                     and tilt_deg(env, s["bottle"]) < self.max_tilt
-                    and not env.finger_contacts(s["bottle"])
+                    and env.released(s["bottle"])
                     and env.body_speed(s["bottle"]) < self.max_speed)
 
     def expert(self, env):
@@ -794,7 +841,7 @@ class PutShelf(Task):
                            until=contact_with(env, b, s["board"]))
         yield from release(env, width=0.075, calls=4)
         yield from lift(env, 0.08)
-        yield from hold(env, 10)
+        yield from hold_still(env)
 
 
 
@@ -805,20 +852,27 @@ class PullOutKey(Task):
     The lock (a 5 cm cube) stands at x in [0.45, 0.55], y in [-0.10, 0.10]; the
     key sits in it turned by 15-35 degrees either way. The key is an articulated
     body: a revolute joint (turn) and a prismatic joint (pull) with detent
-    friction. The lock mechanism: the key slides out only while it is within
-    2 degrees of the slot direction; once out 3 mm the slot's channel stops it turning.
+    friction. The lock's free space, enforced exactly (`on_physics_step`): the
+    key turns only while seated (out <= 0.5 mm) and slides out only within
+    2 degrees of the slot direction; out of its seat, the slot's channel stops
+    it turning. Version 1 used velocity motors as the lock: they gave way
+    (6-19 N) to a straight pull, so an unturned key came out.
 
-    Success (predicate version 1), all at once:
-      - the key is pulled out at least 0.03 m (possible only after turning it to
-        within 2 degrees of the slot direction; the key stays upright on its joints),
+    Success (predicate version 2), all at once and for 1 s (dwell_calls) in a row:
+      - the key is pulled out at least 0.03 m and within 2 degrees of the slot
+        direction (so it was turned back first; it stays upright on its joints),
       - both fingers touch the key (the gripper still holds it).
     """
     name = "pull_out_key"
+    # closer than the others, so the bow's 15-35 deg shows (~34 px): the gripper is out of frame above 0.2 m
+    head_camera = dict(eye=(0.129, 0.320, 0.480), target=(0.490, 0.017, 0.085), fov=25.0)
     horizon = 150
-    predicate_text = "key pulled >= 3 cm (the lock releases only within 2 deg of the slot direction), both fingers on the key"
+    predicate_text = ("key pulled >= 3 cm and within 2 deg of the slot direction (the lock lets it out only there), "
+                      "both fingers on the key; for 1 s")
     lock_top, bow_half = 0.05, (0.015, 0.003, 0.015)
-    unlock_deg, pull_goal, channel_depth = 2.0, 0.03, 0.003
-    turn_friction, pull_friction, locked_force = 0.15, 1.0, 500.0   # N m, N, N
+    unlock_deg, pull_goal, seat_depth = 2.0, 0.03, 0.0005
+    turn_limit, pull_limit = 1.2, 0.06                # rad, m: the joints' ranges, held exactly too
+    turn_friction, pull_friction = 0.15, 1.0          # N m, N: detent friction
     TURN, PULL = 0, 1
 
     def urdf(self) -> str:
@@ -840,8 +894,11 @@ class PullOutKey(Task):
         theta0 = rng.choice([-1.0, 1.0]) * math.radians(rng.uniform(15.0, 35.0))
         lock = p.loadURDF(self.urdf(), (*xy, 0.0), useFixedBase=True, physicsClientId=env.client)
         p.resetJointState(lock, self.TURN, theta0, physicsClientId=env.client)
-        p.changeDynamics(lock, 2, lateralFriction=1.0, physicsClientId=env.client)
-        return dict(lock=lock, xy=np.array(xy))
+        p.changeDynamics(lock, self.PULL, lateralFriction=1.0, physicsClientId=env.client)   # the key link
+        for joint, friction in ((self.TURN, self.turn_friction), (self.PULL, self.pull_friction)):   # detents
+            p.setJointMotorControl2(lock, joint, p.VELOCITY_CONTROL, targetVelocity=0.0, force=friction,
+                                    physicsClientId=env.client)
+        return dict(lock=lock, xy=np.array(xy), key_out=False)
 
     def key_state(self, env) -> tuple[float, float]:
         """(turn angle rad, pulled-out distance m) of the key."""
@@ -850,20 +907,36 @@ class PullOutKey(Task):
                 p.getJointState(lock, self.PULL, physicsClientId=env.client)[0])
 
     def on_physics_step(self, env):
-        """The lock: pulling is blocked unless the key is aligned; once out, the slot's channel stops turning."""
-        lock, c = env.scene["lock"], env.client
-        theta, out = self.key_state(env)
-        in_channel = out > self.channel_depth
-        p.setJointMotorControl2(lock, self.TURN, p.VELOCITY_CONTROL, targetVelocity=0.0,
-                                force=self.locked_force if in_channel else self.turn_friction, physicsClientId=c)
-        unlocked = in_channel or abs(math.degrees(theta)) < self.unlock_deg
-        pull_force = self.pull_friction if unlocked else self.locked_force
-        p.setJointMotorControl2(lock, self.PULL, p.VELOCITY_CONTROL, targetVelocity=0.0, force=pull_force,
-                                physicsClientId=c)
+        """The lock, exactly: a key state outside the lock's free space is put back after every physics step.
 
-    def success(self, env):
-        _, out = self.key_state(env)
-        return bool(out >= self.pull_goal and len(env.finger_contacts(env.scene["lock"], link=self.PULL)) == 2)
+        Free space: seated (out <= seat_depth) at any angle within the turn
+        limit, or aligned (|theta| <= unlock_deg) anywhere along the pull. A key
+        that leaves it came from one of the two: from the seat it is held in
+        the seat (the wards catch), from the channel it is turned back to the
+        channel's edge. Joint velocity is zeroed where a state is put back, like
+        a rigid stop. pybullet's own joint limits and motors are soft under the
+        arm's 87 N and were pushed through (turn -214 deg against +-69).
+        """
+        lock, c, s = env.scene["lock"], env.client, env.scene
+        theta0, out0 = self.key_state(env)
+        theta, out = theta0, out0
+        unlock = math.radians(self.unlock_deg)
+        if out > self.seat_depth and abs(theta) > unlock:
+            if s["key_out"]:
+                theta = float(np.clip(theta, -unlock, unlock))
+            else:
+                out = self.seat_depth
+        theta = float(np.clip(theta, -self.turn_limit, self.turn_limit))
+        out = float(np.clip(out, 0.0, self.pull_limit))
+        for joint, value, was in ((self.TURN, theta, theta0), (self.PULL, out, out0)):
+            if value != was:
+                p.resetJointState(lock, joint, value, targetVelocity=0.0, physicsClientId=c)
+        s["key_out"] = out > self.seat_depth
+
+    def predicate(self, env):
+        theta, out = self.key_state(env)
+        return bool(out >= self.pull_goal and abs(math.degrees(theta)) <= self.unlock_deg
+                    and len(env.finger_contacts(env.scene["lock"], link=self.PULL)) == 2)
 
     def expert(self, env):
         lock = env.scene["lock"]
@@ -883,7 +956,7 @@ class PullOutKey(Task):
             yield from move_to(env, (x, y, grasp_z), top_down(yaw), rot_speed=0.5)
             yield from hold(env, 2)
         yield from move_to(env, (x, y, grasp_z + 0.045), speed=0.03)
-        yield from hold(env, 5)
+        yield from hold_still(env)
 
 
 
@@ -896,34 +969,43 @@ class LiftBottle(Task):
     (y in [-0.10, 0.10]) are random, and so is the bottle's start
     (x in [0.38, 0.46], y in [-0.12, 0.12]; radius 0.028, height 0.13, 0.2 kg).
 
-    Success (predicate version 1), all at once:
+    Success (predicate version 2), all at once and for 1 s (dwell_calls) in a row:
+      - the bottle has been lifted, its base at least 2 cm off the table at some call
+        of the episode (version 1 let a bottle dragged along the table pass),
       - the bottle's centre is within 5 mm (xy) of the target, i.e. touching the wall,
       - its axis is within 8.1 degrees of vertical (axis . z > 0.99),
       - its base is within 5 mm of the table,
-      - no finger touches it and it moves slower than 2 cm/s (it stands by itself).
+      - released: no robot link touches it, and it moves slower than 2 cm/s (it stands by itself).
     """
     name = "lift_bottle"
+    head_camera = dict(eye=(0.062, 0.640, 0.899), target=(0.481, 0.042, 0.169), fov=25.0)
     horizon = 150
-    predicate_text = "bottle centre within 5 mm (xy) of the wall target, axis.z > 0.99, on the table (5 mm), released, < 2 cm/s"
+    predicate_text = ("bottle lifted >= 2 cm at some call, then its centre within 5 mm (xy) of the wall target, axis.z > 0.99, "
+                      "on the table (5 mm), released (no robot link), < 2 cm/s; for 1 s")
     radius, height, mass = 0.028, 0.13, 0.2
-    xy_tol, z_tol, min_cos, max_speed = 0.005, 0.005, 0.99, 0.02
+    xy_tol, z_tol, min_cos, max_speed, lift_min = 0.005, 0.005, 0.99, 0.02, 0.02
 
     def build(self, env, rng):
         face_x = rng.uniform(0.57, 0.63)
         target = np.array([face_x - self.radius, rng.uniform(-0.10, 0.10)])
         start = np.array([rng.uniform(0.38, 0.46), rng.uniform(-0.12, 0.12)])
         wall = add_box(env, (face_x + 0.01, 0.0, 0.06), (0.01, 0.22, 0.06), (0.55, 0.55, 0.6, 1))
-        add_marker(env, (*target, 0.0005), self.radius, (0.9, 0.2, 0.2, 1))
+        marker = add_marker(env, (*target, 0.0005), self.radius, (0.9, 0.2, 0.2, 1))
         bottle = add_cylinder(env, (*start, self.height / 2), self.radius, self.height, BOTTLE_RGBA, self.mass)
-        return dict(bottle=bottle, wall=wall, target=target)
+        return dict(bottle=bottle, wall=wall, target=target, marker=marker, lifted=False)
 
-    def success(self, env):
+    def track(self, env):
+        base_z = env.body_pose(env.scene["bottle"])[0][2] - self.height / 2
+        env.scene["lifted"] = env.scene["lifted"] or base_z > self.lift_min
+
+    def predicate(self, env):
         s = env.scene
         pos, _ = env.body_pose(s["bottle"])
-        return bool(np.linalg.norm(pos[:2] - s["target"]) < self.xy_tol
+        return bool(s["lifted"]
+                    and np.linalg.norm(pos[:2] - s["target"]) < self.xy_tol
                     and axis_z(env, s["bottle"])[2] > self.min_cos
                     and abs(pos[2] - self.height / 2) < self.z_tol
-                    and not env.finger_contacts(s["bottle"])
+                    and env.released(s["bottle"])
                     and env.body_speed(s["bottle"]) < self.max_speed)
 
     def expert(self, env):
@@ -946,7 +1028,7 @@ class LiftBottle(Task):
                            until=contact_with(env, b, env.table))
         yield from release(env, width=PANDA_MAX_WIDTH, calls=4)
         yield from lift(env, 0.08)
-        yield from hold(env, 20)
+        yield from hold_still(env)
 
 
 # Insertion tasks (UniVTAC Insert HDMI / Hole / Tube). Every fixture is a
@@ -1002,10 +1084,10 @@ class InsertionTask(Task):
     axis with a force limit. If the tip stops short (a jam), it backs off,
     re-servos and pushes again, at most `retries` times.
     """
-    lateral_tol: float = 0.0             # predicate (m, m, cosine, m or None = no in-hand clause)
+    lateral_tol: float = 0.0             # predicate (m, m, cosine, m)
     depth_min: float = 0.0
     min_cos: float = 0.99
-    slip_tol: float | None = None
+    slip_tol: float = 0.0
     tip_local = (0.0, 0.0, 0.0)          # object geometry in its body frame
     top_local = (0.0, 0.0, 0.0)
     axis_local = (0.0, 0.0, 1.0)
@@ -1024,13 +1106,15 @@ class InsertionTask(Task):
         s = env.scene
         return insertion_state(env, s["held"], self.tip_local, self.axis_local, s["mouth"], s["hole_orn"])
 
-    def success(self, env: Env) -> bool:
-        """Tip within lateral_tol of the hole axis, >= depth_min past the mouth, axis cos > min_cos, and,
-        where slip_tol is set, held by both fingers with less than slip_tol slip from the nominal grasp."""
-        s = env.scene
+    def inserted(self, env: Env) -> bool:
+        """Tip within lateral_tol of the hole axis, >= depth_min past the mouth, axis cos > min_cos."""
         depth, lateral, cos = self.tip_state(env)
-        held = self.slip_tol is None or held_slip(env, s["held"], self.top_local, self.grasp_depth) < self.slip_tol
-        return bool(lateral < self.lateral_tol and depth >= self.depth_min and cos > self.min_cos and held)
+        return bool(lateral < self.lateral_tol and depth >= self.depth_min and cos > self.min_cos)
+
+    def predicate(self, env: Env) -> bool:
+        """Inserted, and held by both fingers with less than slip_tol slip from the nominal grasp
+        (so it was pushed in by the hand, not dropped in)."""
+        return self.inserted(env) and held_slip(env, env.scene["held"], self.top_local, self.grasp_depth) < self.slip_tol
 
     def expert(self, env: Env) -> Iterator[np.ndarray]:
         s = env.scene
@@ -1066,7 +1150,7 @@ class InsertionTask(Task):
             if depth > self.insert_depth - 0.002:
                 break
             yield from servo_held(env, body, self.tip_local, line(aim - depth * axis, above, step), goal)
-        yield from hold(env, 5)
+        yield from hold_still(env)
 
 
 PEG_RGBA = (0.85, 0.35, 0.15, 1)
@@ -1084,18 +1168,21 @@ class InsertHDMI(InsertionTask):
     6 cm above the table at (0.55, 0.12) +- 5 mm in x and y (UniVTAC's
     position noise), yaw 0, so the plug must also be turned to the port.
 
-    Success (predicate version 1), all at once:
+    Success (predicate version 2), all at once and for 1 s (dwell_calls) in a row:
       - the plug tip's centre is within 5 mm of the port axis,
       - it is at least 5 mm inside the port (full insertion is 10 mm: within 5 mm of fully home),
-      - the plug axis is within 8.1 degrees of vertical (cos > 0.99).
+      - the plug axis is within 8.1 degrees of vertical (cos > 0.99),
+      - both fingers hold it and it slipped less than 1 cm from the nominal grasp (version 1
+        had no held clause: a plug let go 6 mm above the port fell in and passed).
     """
     name = "insert_hdmi"
+    head_camera = dict(eye=(-0.030, 0.436, 0.757), target=(0.486, 0.003, 0.191), fov=25.0)
     horizon = 150
-    predicate_text = "plug tip within 5 mm of the port axis, >= 5 mm deep (of 10), axis cos > 0.99"
+    predicate_text = "plug tip within 5 mm of the port axis, >= 5 mm deep (of 10), axis cos > 0.99, held, slip < 1 cm; for 1 s"
     tip, housing, mass = (0.014, 0.0046, 0.010), (0.022, 0.010, 0.035), 0.03
     clearance, port_depth, holder_clearance = 0.0008, 0.012, 0.004
     port_z, port_noise = 0.06, 0.005
-    lateral_tol, depth_min, min_cos, slip_tol = 0.005, 0.005, 0.99, None
+    lateral_tol, depth_min, min_cos, slip_tol = 0.005, 0.005, 0.99, 0.01
     tip_local = (0.0, 0.0, -0.010)     # body frame at the tip/housing junction
     top_local = (0.0, 0.0, 0.035)
     grasp_depth = 0.015                # the housing is short: the fingertips still end above its bottom
@@ -1136,7 +1223,7 @@ class InsertHole(InsertionTask):
     clearance), 6 cm deep, in a 12 x 12 cm block standing on the table, its
     centre at x 0.55 +- 0.02, y 0.12 +- 0.03 (UniVTAC's noise: +-2 cm x, +-3 cm y).
 
-    Success (predicate version 1), all at once:
+    Success (predicate version 2), all at once and for 1 s (dwell_calls) in a row:
       - the peg's lower end is within 1 cm of the hole axis,
       - it is at least 4 cm below the hole's mouth,
       - the peg axis is within 8.1 degrees of the hole axis (cos > 0.99),
@@ -1144,8 +1231,9 @@ class InsertHole(InsertionTask):
         nominal grasp (grasp target 35 mm below the top).
     """
     name = "insert_hole"
+    head_camera = dict(eye=(-0.097, 0.514, 0.813), target=(0.485, 0.026, 0.175), fov=25.0)
     horizon = 150
-    predicate_text = "peg end within 1 cm of the hole axis, >= 4 cm deep, axis cos > 0.99, held, slip < 4 cm"
+    predicate_text = "peg end within 1 cm of the hole axis, >= 4 cm deep, axis cos > 0.99, held, slip < 4 cm; for 1 s"
     radius, length, mass = 0.012, 0.12, 0.1
     clearance, depth_hole, block = 0.002, 0.06, 0.12
     lateral_tol, depth_min, min_cos, slip_tol = 0.01, 0.04, 0.99, 0.04
@@ -1174,7 +1262,7 @@ class InsertTube(InsertionTask):
     x 0.55 +- 0.02, y 0.12 +- 0.02, its axis pitched toward the robot by a
     random 15-30 degrees, so the hand must tilt to insert.
 
-    Success (predicate version 1), all at once:
+    Success (predicate version 2), all at once and for 1 s (dwell_calls) in a row:
       - the tube's lower end is within 5 mm of the slot axis,
       - it is at least 3 cm past the slot's mouth along the axis,
       - the tube axis is within 8.1 degrees of the slot axis (cos > 0.99, "upright" in the slot),
@@ -1183,10 +1271,11 @@ class InsertTube(InsertionTask):
     Cameras: cam_high and cam_wrist.
     """
     name = "insert_tube"
+    head_camera = dict(eye=(-0.060, 0.480, 0.798), target=(0.498, 0.011, 0.187), fov=25.0)
     cameras = ("cam_high", "cam_wrist")
     horizon = 150
     predicate_text = ("tube end within 5 mm of the pitched slot axis, >= 3 cm deep, axis cos > 0.99, held, "
-                      "slip < 3 cm")
+                      "slip < 3 cm; for 1 s")
     radius, length, mass = 0.010, 0.12, 0.08
     clearance, depth_slot, wall, mouth_z = 0.002, 0.05, 0.03, 0.10
     pitch_range = (15.0, 30.0)           # degrees
@@ -1219,15 +1308,17 @@ class LiftCan(Task):
     hand 90 degrees about the finger axis, sets it down until table contact and
     lets go.
 
-    Success (predicate version 1), all at once:
+    Success (predicate version 2), all at once and for 1 s (dwell_calls) in a row:
       - the can's axis is within 8.1 degrees of vertical (|axis . z| > 0.99),
       - its lower end is within 5 mm of the table (it stands on the table),
-      - no finger touches it and it moves slower than 2 cm/s (it stands by itself).
+      - released: no robot link touches it, and it moves slower than 2 cm/s (it stands by itself).
+    Version 1 judged one instant and "released" by the two finger links only.
     """
     name = "lift_can"
+    head_camera = dict(eye=(-0.165, 0.505, 0.836), target=(0.433, 0.004, 0.181), fov=25.0)
     cameras = ("cam_high", "cam_wrist")
     horizon = 150
-    predicate_text = "can axis |a.z| > 0.99, lower end within 5 mm of the table, released, < 2 cm/s"
+    predicate_text = "can axis |a.z| > 0.99, lower end within 5 mm of the table, released (no robot link), < 2 cm/s; for 1 s"
     height, mass = 0.10, 0.12
     diameters = (0.04, 0.05, 0.06)
     z_tol, min_cos, max_speed = 0.005, 0.99, 0.02
@@ -1242,13 +1333,13 @@ class LiftCan(Task):
                            orn=quat((0.0, math.pi / 2, psi)), rolling_friction=0.002)
         return dict(can=can, radius=radius, psi=psi)
 
-    def success(self, env):
+    def predicate(self, env):
         can = env.scene["can"]
         pos, _ = env.body_pose(can)
         a = axis_z(env, can)
         return bool(abs(a[2]) > self.min_cos
                     and abs(pos[2] - self.height / 2) < self.z_tol
-                    and not env.finger_contacts(can)
+                    and env.released(can)
                     and env.body_speed(can) < self.max_speed)
 
     def expert(self, env):
@@ -1273,10 +1364,10 @@ class LiftCan(Task):
         yield from move_to(env, (held[0], held[1], self.height / 2 - 0.01), speed=0.02,
                            until=contact_with(env, can, env.table))
         yield from release(env, calls=4)
-        approach = frame_axes(upright)[:, 2]
-        back, _ = env.fk(env.last_action[:7])
-        yield from move_to(env, back - 0.06 * approach + (0.0, 0.0, 0.02), speed=0.08)
-        yield from hold(env, 10)
+        # straight up until the open fingers clear the can's top: backing off along the hand would
+        # extend the arm past its reach at this height (IK then jumps branch and the arm sweeps the can)
+        yield from lift(env, 0.08, speed=0.08)
+        yield from hold_still(env)
 
 
 # ----------------------------------------------------------------------------- episodes
@@ -1353,15 +1444,41 @@ def atomic_write(path: str, write: Callable[[str], None]) -> None:
             os.remove(tmp)
 
 
-def write_episode(path: str, ep: Episode, episode: int, sim: SimConfig, task: Task) -> None:
-    """The ACT/UniVTAC layout of SPEC section 5 plus the attributes the oracle and audits check."""
-    import h5py
+def untimed_hdf5(path: str):
+    """A new HDF5 file (h5py.File) whose root records no creation/modification times.
 
+    HDF5 stamps every object's header with times by default, so re-recording
+    the same demo would change its sha256 and make training and evaluation
+    refuse good checkpoints. Datasets take track_times=False; the root and the
+    groups need it on their creation property lists (`untimed_group`).
+    """
+    import h5py
+    fcpl = h5py.h5p.create(h5py.h5p.FILE_CREATE)
+    fcpl.set_obj_track_times(False)
+    order = h5py.h5p.CRT_ORDER_TRACKED | h5py.h5p.CRT_ORDER_INDEXED     # as h5py's track_order=True
+    fcpl.set_link_creation_order(order)
+    fcpl.set_attr_creation_order(order)
+    return h5py.File(h5py.h5f.create(path.encode(), h5py.h5f.ACC_TRUNC, fcpl=fcpl))
+
+
+def untimed_group(parent, name: str):
+    """parent.create_group(name) without creation/modification times (see untimed_hdf5)."""
+    import h5py
+    gcpl = h5py.h5p.create(h5py.h5p.GROUP_CREATE)
+    gcpl.set_obj_track_times(False)
+    return h5py.Group(h5py.h5g.create(parent.id, name.encode(), gcpl=gcpl))
+
+
+def write_episode(path: str, ep: Episode, episode: int, sim: SimConfig, task: Task) -> None:
+    """The ACT/UniVTAC layout of SPEC section 5 plus the attributes the oracle and audits check.
+
+    Byte-identical content gives a byte-identical file (no timestamps anywhere).
+    """
     def write(tmp: str) -> None:
-        with h5py.File(tmp, "w", track_order=True) as f:
-            obs = f.create_group("observations")
+        with untimed_hdf5(tmp) as f:
+            obs = untimed_group(f, "observations")
             obs.create_dataset("qpos", data=ep.qpos, track_times=False)
-            images = obs.create_group("images")
+            images = untimed_group(obs, "images")
             for name, frames in ep.images.items():
                 images.create_dataset(name, data=frames, chunks=(1, *frames.shape[1:]), compression="gzip",
                                       compression_opts=4, track_times=False)
@@ -1463,10 +1580,32 @@ def write_manifest(out_dir: str, manifest: dict) -> None:
 
 
 def is_finished(out_dir: str, task: str, row: dict | None) -> bool:
+    """A verified demo whose file hashes to its row and opens with the row's frame and call counts.
+
+    Opening it catches a truncated file even when someone rewrote the row's
+    sha256 to match it.
+    """
     if not row or not (row.get("success") and row.get("verified")):
         return False
     path = os.path.join(out_dir, task, row.get("file", ""))
-    return os.path.isfile(path) and oracle.file_sha256(path) == row.get("sha256")
+    if not (os.path.isfile(path) and oracle.file_sha256(path) == row.get("sha256")):
+        return False
+    try:
+        ep = load_episode(path)
+    except ValueError:
+        return False
+    return len(ep["qpos"]) == row.get("frames") and len(ep["action_calls"]) == row.get("calls")
+
+
+def remove_stale_temp_files(out_dir: str, task: str, log=print) -> None:
+    """Delete the temp files (`*.tmp`, see atomic_write) a killed recorder left in the task's folder."""
+    folder = os.path.join(out_dir, task)
+    stale = sorted(f for f in os.listdir(folder) if f.endswith(".tmp")) if os.path.isdir(folder) else []
+    for name in stale:
+        os.remove(os.path.join(folder, name))
+    if stale:
+        log(f"{folder}: removed {len(stale)} temp file(s) left by an interrupted run ({', '.join(stale[:3])}"
+            f"{', ...' if len(stale) > 3 else ''})")
 
 
 def record(task: str, episodes: list[int], out_dir: str, sim: SimConfig, workers: int = 2) -> dict:
@@ -1474,6 +1613,7 @@ def record(task: str, episodes: list[int], out_dir: str, sim: SimConfig, workers
     import multiprocessing as mp
     from tqdm import tqdm
     manifest = read_manifest(out_dir, task, sim)
+    remove_stale_temp_files(out_dir, task)
     todo = [e for e in episodes if not is_finished(out_dir, task, manifest["episodes"].get(str(e)))]
     stats = {"task": task, "done": len(episodes) - len(todo), "recorded": 0, "first_try": 0, "failed": [],
              "seconds": [], "calls": []}
@@ -1509,12 +1649,15 @@ def record(task: str, episodes: list[int], out_dir: str, sim: SimConfig, workers
 def parse_episodes(text: str) -> list[int]:
     """'0-99', '7' or '0-9,20-29' -> sorted episode indices."""
     out: set[int] = set()
-    try:
-        for part in text.split(","):
-            lo, _, hi = part.partition("-")
-            out.update(range(int(lo), int(hi or lo) + 1))
-    except ValueError:
-        raise ValueError(f"--episodes {text!r}: expected e.g. 0-99, 7 or 0-9,20-29") from None
+    for part in text.split(","):
+        lo, _, hi = part.partition("-")
+        try:
+            first, last = int(lo), int(hi or lo)
+        except ValueError:
+            raise ValueError(f"--episodes {text!r}: expected e.g. 0-99, 7 or 0-9,20-29") from None
+        if last < first:
+            raise ValueError(f"--episodes {text!r}: the range {part} is reversed; write {last}-{first}")
+        out.update(range(first, last + 1))
     if not out or min(out) < 0:
         raise ValueError(f"--episodes {text!r}: expected non-negative episode indices")
     return sorted(out)

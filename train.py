@@ -194,11 +194,12 @@ def load_demos(data_dir: str, task: str, episodes, preset: Preset) -> tuple[list
     for e in episodes:
         entry = manifest["episodes"].get(str(e))
         if entry is None or not (entry.get("success") and entry.get("verified")):
-            raise ValueError(f"{mpath}: episode {e} has no verified demo; " + oracle.record_hint(task, str(e)))
+            raise ValueError(f"{mpath}: episode {e} has no verified demo; "
+                             + oracle.record_hint(task, str(e), preset.name))
         path = os.path.join(data_dir, task, entry.get("file", f"episode_{e}.hdf5"))
         if not os.path.isfile(path) or oracle.file_sha256(path) != entry.get("sha256"):
             raise ValueError(f"{path}: missing or differs from {mpath} (sha256); delete it and "
-                             + oracle.record_hint(task, str(e)))
+                             + oracle.record_hint(task, str(e), preset.name))
         demos.append(_read_demo(path, e))
     return demos, demos_digest(manifest, episodes)
 
@@ -645,6 +646,8 @@ def main(argv=None) -> None:
     preset.validate()
     if args.steps is not None and args.steps < 1:
         raise SystemExit(f"--steps {args.steps}: must be >= 1")
+    if args.workers < 1:
+        raise SystemExit(f"--workers {args.workers}: need at least 1 recorder process")
     if int(os.environ.get("RANK", "0")) == 0:
         print(f"preset {preset.name}: deviations from the paper (field: paper -> here):")
         for name, (paper, here) in deviations(preset).items():

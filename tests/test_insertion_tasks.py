@@ -80,10 +80,10 @@ def test_peg_dropped_into_the_hole_is_not_a_success(envs):
     depth, lateral, cos = env.task.tip_state(env)
     assert depth == pytest.approx(0.05) and lateral < 1e-6 and cos > 0.9999
     assert st.held_slip(env, s["held"], env.task.top_local, env.task.grasp_depth) == np.inf
-    assert not env.success()
+    assert env.task.inserted(env) and not env.predicate()
 
 
-def test_hdmi_predicate_accepts_a_plug_home_and_rejects_one_short_or_tilted(envs):
+def test_hdmi_insertion_accepts_a_plug_home_and_rejects_one_short_or_tilted(envs):
     env = envs["insert_hdmi"]
     env.reset(0, render=False)
     s, c = env.scene, env.client
@@ -92,7 +92,7 @@ def test_hdmi_predicate_accepts_a_plug_home_and_rejects_one_short_or_tilted(envs
         junction = s["mouth"] + (0.0, 0.0, 0.010 - depth)                  # tip is 10 mm below the junction
         p.resetBasePositionAndOrientation(s["held"], junction.tolist(), p.getQuaternionFromEuler((roll, 0, 0)),
                                           physicsClientId=c)
-        return env.success()
+        return env.task.inserted(env)
 
     assert place(0.0098)                                               # fully home
     assert not place(0.004)                                            # 4 mm in: short of the 5 mm

@@ -50,7 +50,7 @@ def test_task_builds_and_predicate_is_false_at_reset(envs, name):
     env = envs[name]
     obs = env.reset(0, render=False)
     assert obs["qpos"].shape == (8,) and obs["qpos"].dtype == np.float32
-    assert not env.success()
+    assert not env.predicate() and not env.success()
     assert env.cameras == (("cam_high", "cam_wrist") if name in TWO_CAMERA_TASKS else ("cam_high",))
     assert 0 < env.horizon <= 300
 
@@ -182,7 +182,7 @@ def test_recorder_writes_the_layout_resumes_and_refuses_truncated_files(tmp_path
 
 def test_manifest_of_another_configuration_is_refused(tmp_path):
     out = str(tmp_path)
-    st.write_manifest(out, {"task": "lift_can", "predicate_version": "1",
+    st.write_manifest(out, {"task": "lift_can", "predicate_version": st.TASKS["lift_can"].predicate_version,
                             "sim_config": st.SimConfig(image_size=(32, 32)).to_dict(), "episodes": {}})
     with pytest.raises(ValueError, match="sim_config"):
         st.read_manifest(out, "lift_can", st.SimConfig())

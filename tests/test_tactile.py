@@ -5,6 +5,7 @@ import numpy as np
 import pybullet as p
 import pytest
 
+import sim_tasks
 import tactile as T
 
 CFG = T.TactileConfig()
@@ -258,6 +259,35 @@ def test_rendering_only_reads_the_simulation():
     with_render, without = run(True), run(False)
     assert with_render[2] >= 4                                               # the grasp really was sensed
     assert with_render[:2] == without[:2]
+
+
+@pytest.mark.parametrize("seed", [2, 3])
+def test_insert_hdmi_grip_shows_on_both_pads(seed):
+    """Whenever both fingers hold the HDMI plug, each gel shows an imprint over more than a quarter of its window.
+
+    The sensor reads penetration, so the physics must carry a grip where the bodies overlap. pybullet also solves
+    contact points that are still open (positive distance) unless the finger links' contactProcessingThreshold
+    is 0, and on the plug's flat housing such points took the right finger's 20 N across a 0.03-0.09 mm gap:
+    a blank right image in 7 calls of seed 3, and under a quarter of the window in 31 (seed 3) and 32 (seed 2).
+    """
+    env = sim_tasks.make_env("insert_hdmi")
+    try:
+        env.reset(seed, render=False)
+        plug = env.scene["held"]
+        sensors = T.attach_panda(env.client, env.robot, env.sim.tactile_config())
+        held = 0
+        for a in env.task.expert(env):
+            if env.success() or env.calls >= env.horizon:
+                break
+            env.step(a, render=False)
+            if env.finger_contacts(plug) == set(T.PANDA_FINGER_LINKS.values()):
+                held += 1
+                for s in sensors:
+                    area = (s.sense()[0] > 0).mean()
+                    assert area > 0.25, f"call {env.calls}: the {s.side} gel shows {area:.0%} of the grip window"
+        assert held > 30                                                     # the grasp, carry and insertion
+    finally:
+        env.close()
 
 
 def test_depth_agrees_with_pybullet_penetration():

@@ -1,0 +1,210 @@
+"""The task audit a skeptical reviewer would run: shortcut policies, pixel sizes, calls after the release.
+
+Each shortcut is a generator policy for `sim_tasks.run_expert(env, seed,
+policy=...)`, built from the experts' own primitives; a valid task makes
+every one of them fail. The tests use them on a few seeds; the command line
+counts them over more seeds, measures how many head-camera pixels the objects
+that decide success cover, and how many calls of each recorded demo follow
+its release (the numbers in the README and the issue notes):
+
+    python -m tests.audit --seeds 0-9                       # shortcuts and the noisy expert
+    python -m tests.audit --pixels --seeds 0-19 --size 64 64
+    python -m tests.audit --demos data                      # calls after the release in recorded demos
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+
+import numpy as np
+import pybullet as p
+
+import sim_tasks as st
+
+
+def hold_still(env):
+    """Keep the last commanded action forever (the loop stops at success or the horizon)."""
+    while True:
+        yield env.last_action.copy()
+
+
+def key_pulled_without_turning(env):
+    """Grasp the key at its starting angle and pull straight out, never turning it back."""
+    task = env.task
+    theta, _ = task.key_state(env)
+    x, y = env.scene["xy"]
+    grasp_z = task.lock_top + 0.005 + 2 * task.bow_half[2] - 0.012
+    yield from st.move_to(env, (x, y, grasp_z + 0.08), st.top_down(theta), width=st.PANDA_MAX_WIDTH)
+    yield from st.move_to(env, (x, y, grasp_z), speed=0.08)
+    yield from st.grasp(env, env.scene["lock"], link=task.PULL)
+    yield from st.move_to(env, (x, y, grasp_z + 0.045), speed=0.03)
+    yield from hold_still(env)
+
+
+def key_jiggled_out(env, rng=None):
+    """Grasp, then pull while twisting the wrist back and forth by +-10 degrees around the start angle."""
+    task = env.task
+    theta, _ = task.key_state(env)
+    x, y = env.scene["xy"]
+    grasp_z = task.lock_top + 0.005 + 2 * task.bow_half[2] - 0.012
+    yield from st.move_to(env, (x, y, grasp_z + 0.08), st.top_down(theta), width=st.PANDA_MAX_WIDTH)
+    yield from st.move_to(env, (x, y, grasp_z), speed=0.08)
+    yield from st.grasp(env, env.scene["lock"], link=task.PULL)
+    for i in range(30):
+        yaw = theta + math.radians(10.0) * (1 if i % 2 else -1)
+        yield from st.move_to(env, (x, y, grasp_z + 0.0015 * (i + 1)), st.top_down(yaw), rot_speed=2.0)
+    yield from hold_still(env)
+
+
+def bottle_dragged_to_the_wall(env):
+    """Lift Bottle without lifting: grasp, slide the bottle along the table to the target, let go."""
+    task, s = env.task, env.scene
+    b = s["bottle"]
+    pos, _ = env.body_pose(b)
+    grasp_z = task.height - 0.035
+    down = st.top_down(0.0)
+    yield from st.move_to(env, (pos[0], pos[1], grasp_z + 0.08), down, width=st.PANDA_MAX_WIDTH)
+    yield from st.move_to(env, (pos[0], pos[1], grasp_z), down, speed=0.08)
+    yield from st.grasp(env, b)
+    tx, ty = s["target"]
+    yield from st.move_to(env, (tx - 0.025, ty, grasp_z + 0.001), speed=0.05)
+    yield from st.move_to(env, (tx + 0.01, ty, grasp_z + 0.001), speed=0.03, until=st.contact_with(env, b, s["wall"]))
+    yield from st.release(env, width=st.PANDA_MAX_WIDTH, calls=4)
+    yield from st.lift(env, 0.08)
+    yield from hold_still(env)
+
+
+def plug_dropped_from_the_hover_point(env):
+    """Insert HDMI without pushing: the expert up to its hover point over the port, then the gripper opens."""
+    for a in env.task.expert(env):
+        yield a
+        depth, lateral, _ = env.task.tip_state(env)
+        if -0.008 < depth < -0.004 and lateral < 0.001:     # hovering over the mouth, aligned
+            break
+    yield from st.release(env, width=st.PANDA_MAX_WIDTH, calls=4)
+    yield from st.lift(env, 0.05)
+    yield from hold_still(env)
+
+
+def noisy_expert(env, std: float = 0.02, seed: int = 0):
+    """The expert with Gaussian noise (rad) on every commanded arm joint target."""
+    rng = np.random.default_rng(seed)
+    for a in env.task.expert(env):
+        a = a.copy()
+        a[:7] += rng.normal(0.0, std, 7).astype(np.float32)
+        yield a
+    yield from hold_still(env)
+
+
+def calls_after_release(action_calls) -> int | None:
+    """How many policy calls follow the release: the first call, after the grasp closed, that commands a wider gripper.
+
+    None when the gripper never opens again (the insertions and the key hold on).
+    """
+    width = np.asarray(action_calls)[:, 7]
+    closing = np.flatnonzero(np.diff(width) < 0)
+    if not len(closing):
+        return None
+    opening = np.flatnonzero(np.diff(width[closing[0]:]) > 0)
+    return None if not len(opening) else len(width) - (closing[0] + opening[0] + 1) - 1
+
+
+SHORTCUTS = {
+    "pull_out_key": {"pull without turning": key_pulled_without_turning, "pull while jiggling": key_jiggled_out},
+    "lift_bottle": {"drag without lifting": bottle_dragged_to_the_wall},
+    "insert_hdmi": {"drop the plug at the hover point": plug_dropped_from_the_hover_point},
+}
+
+
+# (scene key, link or None for the base) of the bodies whose pose the predicate judges, per task
+DECISIVE = {
+    "put_shelf": {"bottle": ("bottle", None), "shelf board": ("board", None)},
+    "pull_out_key": {"key": ("lock", st.PullOutKey.PULL), "lock": ("lock", -1)},
+    "lift_bottle": {"bottle": ("bottle", None), "target marker": ("marker", None), "wall": ("wall", None)},
+    "insert_hdmi": {"plug": ("held", None), "port": ("fixture", None)},
+    "insert_hole": {"peg": ("held", None), "hole block": ("fixture", None)},
+    "insert_tube": {"tube": ("held", None), "slot": ("fixture", None)},
+    "lift_can": {"can": ("can", None)},
+}
+
+
+def decisive_pixels(env) -> dict[str, int]:
+    """Pixels of cam_high (at env.sim.image_size) that show each decisive object, from the segmentation mask."""
+    h, w = env.sim.image_size
+    cam = env.task.head_camera
+    view = p.computeViewMatrix(cam["eye"], cam["target"], (0, 0, 1))
+    proj = p.computeProjectionMatrixFOV(cam["fov"], w / h, 0.02, 3.0)
+    seg = np.asarray(p.getCameraImage(w, h, view, proj, renderer=p.ER_TINY_RENDERER,
+                                      flags=p.ER_SEGMENTATION_MASK_OBJECT_AND_LINKINDEX,
+                                      physicsClientId=env.client)[4]).reshape(h, w)
+    body, link = seg & ((1 << 24) - 1), (seg >> 24) - 1
+    out = {}
+    for name, (key, want_link) in DECISIVE[env.task.name].items():
+        mask = (body == env.scene[key]) & (seg >= 0)
+        out[name] = int((mask & (link == want_link)).sum() if want_link is not None else mask.sum())
+    return out
+
+
+def demo_release_calls(data_dir: str, task: str) -> list[int | None]:
+    """calls_after_release of every verified demo in data_dir/task (the manifest's rows)."""
+    with open(st.manifest_file(data_dir, task)) as f:
+        rows = json.load(f)["episodes"]
+    return [calls_after_release(st.load_episode(os.path.join(data_dir, task, r["file"]))["action_calls"])
+            for r in rows.values() if r.get("success") and r.get("verified")]
+
+
+def persists(env, calls: int = 20) -> bool:
+    """After an episode stopped on success: does the predicate still hold after `calls` more calls of holding still?"""
+    for _ in range(calls):
+        env.step(env.last_action, render=False)
+    return env.predicate()
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description="Count shortcut policies' successes (they should all fail).")
+    ap.add_argument("--seeds", default="0-9")
+    ap.add_argument("--noisy", default="put_shelf,insert_hdmi,insert_hole", help="tasks for the noisy-expert persistence check")
+    ap.add_argument("--noise", type=float, default=0.008, help="noisy expert: std of the joint-target noise, rad")
+    ap.add_argument("--pixels", action="store_true", help="head-camera pixels of the decisive objects at reset")
+    ap.add_argument("--size", type=int, nargs=2, default=(64, 64), metavar=("H", "W"), help="image size for --pixels")
+    ap.add_argument("--demos", help="data folder: calls after the release in its recorded demos")
+    args = ap.parse_args(argv)
+    seeds = st.parse_episodes(args.seeds)
+    if args.pixels:
+        for task in st.TASKS:
+            with st.make_env(task, st.SimConfig(image_size=tuple(args.size))) as env:
+                counts = []
+                for s in seeds:
+                    env.reset(s, render=False)
+                    counts.append(decisive_pixels(env))
+            print(f"{task:13s} " + ", ".join(f"{k} {min(c[k] for c in counts)}/{int(np.median([c[k] for c in counts]))}"
+                                             for k in counts[0]) + f"  (min/median px at {args.size[0]}x{args.size[1]})")
+        return 0
+    if args.demos:
+        for task in st.TASKS:
+            after = [a for a in demo_release_calls(args.demos, task) if a is not None]
+            print(f"{task:13s} " + (f"{len(after)} demos: {min(after)}-{max(after)} calls after the release "
+                                    f"(mean {np.mean(after):.1f})" if after else "no release (held to the end)"))
+        return 0
+    for task, policies in SHORTCUTS.items():
+        with st.make_env(task) as env:
+            for name, policy in policies.items():
+                wins = [s for s in seeds if st.run_expert(env, s, render=False, policy=policy(env)).success]
+                print(f"{task:13s} {name:34s} {len(wins)}/{len(seeds)} succeed  {wins or ''}", flush=True)
+    for task in filter(None, args.noisy.split(",")):
+        with st.make_env(task) as env:
+            won = kept = 0
+            for s in seeds:
+                if st.run_expert(env, s, render=False, policy=noisy_expert(env, args.noise, s)).success:
+                    won += 1
+                    kept += persists(env)
+            print(f"{task:13s} noisy expert (std {args.noise} rad)       {won}/{len(seeds)} succeed, "
+                  f"{kept} of them still true 2 s later", flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

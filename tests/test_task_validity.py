@@ -1,0 +1,212 @@
+"""Each task's name is its test: the shortcuts a skeptical reviewer tried fail, successes persist, demos show the release.
+
+Real pybullet physics throughout; the shortcut policies are in tests/audit.py
+(`python -m tests.audit --seeds 0-9` counts them over more seeds).
+"""
+import math
+import os
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pybullet as p
+import pytest
+
+import oracle
+import sim_tasks as st
+from conftest import write_demo_folder
+from tests import audit
+
+ALL_TASKS = tuple(st.TASKS)
+RELEASE_TASKS = ("put_shelf", "lift_bottle", "lift_can")
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+@pytest.fixture(scope="module")
+def envs():
+    made = {}
+    yield lambda name: made.setdefault(name, st.make_env(name))
+    for env in made.values():
+        env.close()
+
+
+@pytest.mark.parametrize("task,name", [(t, n) for t, policies in audit.SHORTCUTS.items() for n in policies])
+def test_shortcut_fails(envs, task, name):
+    env = envs(task)
+    for seed in (0, 1):
+        ep = st.run_expert(env, seed, render=False, policy=audit.SHORTCUTS[task][name](env))
+        assert not ep.success and len(ep.action_calls) == env.horizon, f"{task}: {name}, seed {seed}"
+
+
+def test_unturned_key_stays_in_its_seat(envs):
+    env = envs("pull_out_key")
+    st.run_expert(env, 1, render=False, policy=audit.key_pulled_without_turning(env))
+    theta, out = env.task.key_state(env)
+    assert out <= env.task.seat_depth and abs(math.degrees(theta)) > 10.0
+
+
+def test_lock_holds_under_random_actions(envs):
+    """Random joint targets over the whole range: the key never leaves the lock's free space or its joint ranges."""
+    env, task = envs("pull_out_key"), st.TASKS["pull_out_key"]
+    rng = np.random.default_rng(0)
+    lo, hi = np.array(st.IK_LOWER[:7]), np.array(st.IK_UPPER[:7])
+    env.reset(3, render=False)
+    for _ in range(60):
+        env.step(np.append(rng.uniform(lo, hi), rng.uniform(0.0, 0.08)).astype(np.float32), render=False)
+        theta, out = task.key_state(env)
+        assert abs(theta) <= task.turn_limit and 0.0 <= out <= task.pull_limit
+        assert out <= task.seat_depth or abs(math.degrees(theta)) <= task.unlock_deg + 1e-9
+    assert not env.success()
+
+
+@pytest.mark.parametrize("name", ALL_TASKS)
+def test_random_actions_fail(envs, name):
+    env = envs(name)
+    rng = np.random.default_rng(1)
+    home = np.array(st.PANDA_HOME)
+
+    def random_policy():
+        while True:
+            yield np.append(home + rng.normal(0.0, 0.3, 7), rng.uniform(0.0, 0.08)).astype(np.float32)
+
+    assert not st.run_expert(env, 0, render=False, policy=random_policy()).success
+
+
+def test_success_needs_the_predicate_for_the_whole_dwell(envs):
+    """A predicate that holds for fewer than dwell_calls consecutive calls is not a success."""
+    env = envs("put_shelf")
+    env.reset(0, render=False)
+    expert = env.task.expert(env)
+    while not env.predicate():
+        env.step(next(expert), render=False)
+    first = env.calls
+    for _ in range(env.task.dwell_calls // 2):
+        env.step(next(expert), render=False)
+        assert env.predicate() and not env.success()
+    bottle, target = env.scene["bottle"], env.scene["target"]
+    p.resetBasePositionAndOrientation(bottle, (target + (0.0, 0.04, 0.0)).tolist(), (0, 0, 0, 1),
+                                      physicsClientId=env.client)                 # knocked 4 cm sideways
+    env.step(env.last_action, render=False)
+    assert env.streak == 0 and not env.success()
+    p.resetBasePositionAndOrientation(bottle, target.tolist(), (0, 0, 0, 1), physicsClientId=env.client)
+    while not env.success():
+        env.step(env.last_action, render=False)
+    assert env.calls - first > env.task.dwell_calls + env.task.dwell_calls // 2
+    assert env.streak == env.task.dwell_calls
+
+
+def test_demo_ends_when_the_success_has_persisted(envs):
+    env = envs("insert_hole")
+    ep = st.run_expert(env, 0, render=False)
+    assert ep.success and env.streak == env.task.dwell_calls
+    env.reset(0, render=False)
+    held = []
+    for a in ep.action_calls:
+        env.step(a, render=False)
+        held.append(env.predicate())
+    assert all(held[-env.task.dwell_calls:]) and not all(held[-env.task.dwell_calls - 1:])
+
+
+def test_object_supported_by_the_hand_is_not_released(envs):
+    """The bottle stands on its target with the open hand's palm resting on its top: no finger touches it,
+    but it is not standing by itself."""
+    env = envs("put_shelf")
+    env.reset(0, render=False)
+    bottle, target, task = env.scene["bottle"], env.scene["target"], env.task
+    p.resetBasePositionAndOrientation(bottle, target.tolist(), (0, 0, 0, 1), physicsClientId=env.client)
+    top = target[2] + task.height / 2
+    q = env.ik((target[0], target[1], top - 0.041), st.top_down(math.pi / 2))   # palm ~1 mm into the top
+    for j, v in zip(st.PANDA_ARM_JOINTS, q):
+        p.resetJointState(env.robot, j, float(v), physicsClientId=env.client)
+    for _ in range(5):
+        env.step(st.action(q, st.PANDA_MAX_WIDTH), render=False)
+    assert not env.finger_contacts(bottle) and env.touching(env.robot, bottle)   # the palm, not a finger
+    pos, _ = env.body_pose(bottle)
+    assert np.all(np.abs(pos - target) < task.tol) and st.tilt_deg(env, bottle) < task.max_tilt
+    assert not env.released(bottle) and not env.predicate()
+
+
+def test_lift_bottle_target_changes_the_head_camera_image(envs):
+    env = envs("lift_bottle")
+    for seed in range(4):
+        env.reset(seed, render=False)
+        with_marker = env.render_camera("cam_high").astype(int)
+        p.removeBody(env.scene["marker"], physicsClientId=env.client)
+        without = env.render_camera("cam_high").astype(int)
+        changed = int((np.abs(with_marker - without).sum(-1) > 30).sum())
+        assert changed >= 4, f"seed {seed}: the target marker covers {changed} px of cam_high"
+
+
+@pytest.mark.parametrize("name", RELEASE_TASKS)
+def test_demos_go_on_after_the_release(envs, name):
+    """The release is not the demo's last action: the expert lets go, retreats and holds for the dwell.
+
+    The predicate can hold from the release call itself, so at least dwell_calls - 1 calls follow it.
+    """
+    for seed in (0, 1):
+        ep = st.run_expert(envs(name), seed, render=False)
+        after = audit.calls_after_release(ep.action_calls)
+        assert ep.success and after is not None and after >= st.DWELL_CALLS - 1, f"{name} seed {seed}: {after}"
+
+
+def test_a_knocked_off_object_lands_on_the_floor(envs):
+    env = envs("lift_can")
+    env.reset(0, render=False)
+    p.resetBasePositionAndOrientation(env.scene["can"], (1.4, 0.0, 0.3), (0, 0, 0, 1), physicsClientId=env.client)
+    for _ in range(20):
+        env.step(env.last_action, render=False)
+    z = env.body_pose(env.scene["can"])[0][2]
+    assert st.FLOOR_Z < z < st.FLOOR_Z + 0.1 and env.body_speed(env.scene["can"]) < 0.05
+
+
+# ----------------------------------------------------------------------------- the recorder's reliability
+
+def test_identical_content_gives_identical_files(tmp_path, envs):
+    env = envs("lift_can")
+    ep = st.run_expert(env, 0, render=True)
+    a, b = str(tmp_path / "a.hdf5"), str(tmp_path / "b.hdf5")
+    st.write_episode(a, ep, 0, env.sim, env.task)
+    time.sleep(1.1)                                                   # HDF5 stamps times in whole seconds
+    st.write_episode(b, ep, 0, env.sim, env.task)
+    assert oracle.file_sha256(a) == oracle.file_sha256(b)
+    np.testing.assert_array_equal(st.load_episode(a)["action_calls"], ep.action_calls)
+
+
+def test_stale_temp_files_are_removed_and_a_rehashed_truncated_file_is_re_recorded(tmp_path, capsys):
+    out = str(tmp_path / "data")
+    st.record("lift_bottle", [0], out, st.SimConfig(), workers=1)
+    folder = os.path.join(out, "lift_bottle")
+    stale = os.path.join(folder, "episode_7.hdf5.abc123.tmp")
+    with open(stale, "wb") as f:
+        f.write(b"half a file")
+    path = os.path.join(folder, "episode_0.hdf5")
+    with open(path, "r+b") as f:
+        f.truncate(os.path.getsize(path) // 2)
+    manifest = st.read_manifest(out, "lift_bottle", st.SimConfig())
+    manifest["episodes"]["0"]["sha256"] = oracle.file_sha256(path)    # someone "fixed" the hash
+    st.write_manifest(out, manifest)
+    again = st.record("lift_bottle", [0], out, st.SimConfig(), workers=1)
+    assert again["recorded"] == 1 and not os.path.exists(stale)
+    assert "removed 1 temp file" in capsys.readouterr().out
+    assert st.is_finished(out, "lift_bottle", st.read_manifest(out, "lift_bottle", st.SimConfig())["episodes"]["0"])
+
+
+def test_bad_command_lines_get_one_line_errors(capsys):
+    assert st.main(["--task", "put_shelf", "--image-size", "0", "0", "--out", "/nonexistent"]) == 2
+    assert st.main(["--task", "put_shelf", "--episodes", "5-2", "--out", "/nonexistent"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 2 and "image_size (0, 0)" in err[0] and "reversed" in err[1] and "2-5" in err[1]
+    run = subprocess.run([sys.executable, "train.py", "--arm", "act", "--workers", "0", "--data", "/nonexistent"],
+                         cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert run.returncode != 0 and "--workers 0" in run.stderr.strip().splitlines()[-1]
+
+
+def test_hint_after_a_missing_demo_names_the_preset(tmp_path):
+    """Demos at the smoke preset's sizes: the hint must re-record at those sizes, not the recorder's default."""
+    import train
+    smoke = train.PRESETS["smoke"]
+    data = write_demo_folder(tmp_path, "put_shelf", [0], image_size=smoke.image_size, tactile_size=smoke.tactile_size)
+    with pytest.raises(ValueError) as err:
+        train.load_demos(data, "put_shelf", [0, 1], smoke)
+    assert "episode 1" in str(err.value) and "--preset smoke" in str(err.value)

@@ -29,9 +29,14 @@ import numpy as np
 TACTILE_STREAMS = ("tac_left", "tac_right")
 
 
-def record_hint(task: str, episodes: str = "E", preset: str | None = None) -> str:
-    """The fix every refusal ends with: re-run the recorder for what is missing (at the preset's image sizes)."""
+def record_hint(task: str, episodes: str = "E", preset: str | None = None, sim_config: dict | None = None) -> str:
+    """The fix every refusal ends with: re-run the recorder for what is missing, at the image sizes of the
+    preset or, without one, of the manifest's recorded sim_config (the recorder's defaults are the cpu preset's)."""
     flags = f" --preset {preset}" if preset else ""
+    if not preset and sim_config and "image_size" in sim_config:
+        tac = sim_config.get("tactile")
+        flags = " --image-size {} {}".format(*sim_config["image_size"])
+        flags += " --tactile-size {} {}".format(*tac["size"]) if isinstance(tac, dict) and "size" in tac else ""
     return f"record it with `python sim_tasks.py --task {task} --episodes {episodes}{flags} --out DATA`"
 
 
@@ -175,7 +180,7 @@ def file_sha256(path: str) -> str:
 def demo_entry(manifest: dict, path: str, task: str, episode: int, seed: int) -> dict:
     """The manifest row of `episode`, refused unless it is a verified success recorded from `seed`."""
     entry = manifest["episodes"].get(str(episode))
-    redo = record_hint(task, str(episode))
+    redo = record_hint(task, str(episode), sim_config=manifest.get("sim_config"))
     if entry is None:
         raise ValueError(f"{path}: no demo for episode {episode}; " + redo)
     if entry.get("seed") != seed:
@@ -243,7 +248,7 @@ def load_reference(data_dir: str, task: str, episode: int, seed: int, cfg: Oracl
     path = os.path.join(data_dir, task, entry.get("file", f"episode_{episode}.hdf5"))
     if not os.path.isfile(path):
         raise FileNotFoundError(f"{path}: demo of episode {episode} listed in {mpath} is missing; "
-                                + record_hint(task, str(episode)))
+                                + record_hint(task, str(episode), sim_config=manifest.get("sim_config")))
     if file_sha256(path) != entry.get("sha256"):
         raise ValueError(f"{path}: sha256 differs from {mpath} (file changed or truncated); "
                          "delete it and re-record the demo")

@@ -157,7 +157,6 @@ class SimConfig:
 # ----------------------------------------------------------------------------- task registry
 
 TASKS: dict[str, "Task"] = {}
-DWELL_CALLS = 10     # 1 s at 10 Hz: a success is a state that persists, not one instant of a passing motion
 
 
 def register(cls):
@@ -169,7 +168,7 @@ def register(cls):
 class Task:
     """One task: scene, seeded randomisation, predicate, horizon, cameras, expert.
 
-    Subclasses set the class attributes and implement build / success / expert.
+    Subclasses set the class attributes (name, head_camera, ...) and implement build / predicate / expert.
     build() may only draw random numbers from the rng it is given (seeded by
     the episode), so the same seed always rebuilds the same scene; it returns
     a dict of whatever the predicate and the expert need (body ids, targets).
@@ -179,9 +178,9 @@ class Task:
     # cam_high, fixed (up = +z): above and behind the robot's left shoulder, ~40 deg down, fitted per task so
     # every randomised start and goal and the gripper's path stay in frame at the largest scale (6-7 mm/px
     # at 64x64); version 1 shared one camera from beyond the workspace, behind Lift Bottle's wall
-    head_camera: dict = {}
-    horizon: int = 150                    # policy calls (10 Hz): every task uses 150, 1.6-2.3x its expert
-    dwell_calls: int = DWELL_CALLS        # the predicate must hold this many consecutive calls (1 s) to count
+    head_camera: dict                     # eye, target, fov: every task sets its own
+    horizon: int = 150                    # policy calls (10 Hz): every task uses 150, 1.5-2x its expert's mean
+    dwell_s: float = 1.0                  # the predicate must hold this long (consecutive calls) to count
     predicate_version: str = "2"
     predicate_text: str = ""              # one line for --list and the README table
     grasp_offset: tuple[float, float] = (0.0, 0.0)   # expert's grasp error (hand x, finger axis), m; tests perturb it
@@ -316,9 +315,17 @@ class Env:
         """The task's success condition now (one instant)."""
         return bool(self.task.predicate(self))
 
+    @property
+    def dwell_calls(self) -> int:
+        """Consecutive calls the predicate must hold: the task's dwell_s at the control rate (10 at 10 Hz).
+
+        A success is a state that persists, not one instant of a passing motion.
+        """
+        return max(1, round(self.task.dwell_s * self.sim.control_hz))
+
     def success(self) -> bool:
-        """Success: the predicate has held for the task's dwell_calls consecutive calls (recorder and evaluation alike)."""
-        return self.streak >= self.task.dwell_calls
+        """Success: the predicate has held for dwell_calls consecutive calls (recorder and evaluation alike)."""
+        return self.streak >= self.dwell_calls
 
     # -- observing
     def qpos(self) -> np.ndarray:
@@ -786,7 +793,7 @@ class PutShelf(Task):
     bottle (radius 0.028, height 0.13, 0.2 kg) starts at x in [0.38, 0.45],
     y in [-0.12, 0.12].
 
-    Success (predicate version 2), all at once and for 1 s (dwell_calls) in a
+    Success (predicate version 2), all at once and for 1 s (dwell_s) in a
     row, relative to the place target (the compartment centre on the board):
       - |dy| < 0.01 (lateral), |dx| < 0.02 (depth), |dz| < 0.01 (standing on the board),
       - tilt under 15 degrees,
@@ -858,7 +865,7 @@ class PullOutKey(Task):
     it turning. Version 1 used velocity motors as the lock: they gave way
     (6-19 N) to a straight pull, so an unturned key came out.
 
-    Success (predicate version 2), all at once and for 1 s (dwell_calls) in a row:
+    Success (predicate version 2), all at once and for 1 s (dwell_s) in a row:
       - the key is pulled out at least 0.03 m and within 2 degrees of the slot
         direction (so it was turned back first; it stays upright on its joints),
       - both fingers touch the key (the gripper still holds it).
@@ -884,9 +891,10 @@ class PullOutKey(Task):
         key = box_urdf_link("key", 0.02, [((0, 0, -0.02), (0.008, 0.0015, 0.02)), ((0, 0, 0.005 + bz), (bx, by, bz))],
                             (0.7, 0.7, 0.75, 1))
         joints = (f'<joint name="turn" type="revolute"><parent link="lock"/><child link="rotor"/>'
-                  f'<origin xyz="0 0 {t}"/><axis xyz="0 0 1"/><limit lower="-1.2" upper="1.2" effort="10" velocity="5"/></joint>'
+                  f'<origin xyz="0 0 {t}"/><axis xyz="0 0 1"/><limit lower="{-self.turn_limit}" '
+                  f'upper="{self.turn_limit}" effort="10" velocity="5"/></joint>'
                   '<joint name="pull" type="prismatic"><parent link="rotor"/><child link="key"/>'
-                  '<axis xyz="0 0 1"/><limit lower="0" upper="0.06" effort="100" velocity="1"/></joint>')
+                  f'<axis xyz="0 0 1"/><limit lower="0" upper="{self.pull_limit}" effort="100" velocity="1"/></joint>')
         return cached_text_file(f'<robot name="key_lock">{lock}{rotor}{key}{joints}</robot>', "ovtf_key_lock", ".urdf")
 
     def build(self, env, rng):
@@ -898,7 +906,7 @@ class PullOutKey(Task):
         for joint, friction in ((self.TURN, self.turn_friction), (self.PULL, self.pull_friction)):   # detents
             p.setJointMotorControl2(lock, joint, p.VELOCITY_CONTROL, targetVelocity=0.0, force=friction,
                                     physicsClientId=env.client)
-        return dict(lock=lock, xy=np.array(xy), key_out=False)
+        return dict(lock=lock, xy=np.array(xy), key_out=False, limits=None)
 
     def key_state(self, env) -> tuple[float, float]:
         """(turn angle rad, pulled-out distance m) of the key."""
@@ -932,22 +940,37 @@ class PullOutKey(Task):
             if value != was:
                 p.resetJointState(lock, joint, value, targetVelocity=0.0, physicsClientId=c)
         s["key_out"] = out > self.seat_depth
+        # the same free space as joint limits for the next step, so the solver pushes back on the fingers
+        # (the put-back above alone let a hand turned 20 deg off the channel sink 3-4 mm into the key)
+        turn = unlock if s["key_out"] else self.turn_limit
+        pull = self.pull_limit if s["key_out"] or abs(theta) <= unlock else self.seat_depth
+        if s["limits"] != (turn, pull):
+            s["limits"] = (turn, pull)
+            p.changeDynamics(lock, self.TURN, jointLowerLimit=-turn, jointUpperLimit=turn, physicsClientId=c)
+            p.changeDynamics(lock, self.PULL, jointLowerLimit=0.0, jointUpperLimit=pull, physicsClientId=c)
 
     def predicate(self, env):
         theta, out = self.key_state(env)
         return bool(out >= self.pull_goal and abs(math.degrees(theta)) <= self.unlock_deg
                     and len(env.finger_contacts(env.scene["lock"], link=self.PULL)) == 2)
 
-    def expert(self, env):
-        lock = env.scene["lock"]
+    def grasp_pose(self, env) -> tuple[np.ndarray, float]:
+        """Grasp-target position on the key's bow (12 mm below its top) and the key's angle (the hand's yaw)."""
         theta, _ = self.key_state(env)
         x, y = grasp_xy(env.scene["xy"], theta, self.grasp_offset)
-        grasp_z = self.lock_top + 0.005 + 2 * self.bow_half[2] - 0.012
-        yield from move_to(env, (x, y, grasp_z + 0.08), top_down(theta), width=PANDA_MAX_WIDTH)
-        yield from move_to(env, (x, y, grasp_z), speed=0.08)
-        yield from grasp(env, lock, link=self.PULL)
+        return np.array([x, y, self.lock_top + 0.005 + 2 * self.bow_half[2] - 0.012]), theta
+
+    def grasp_key(self, env) -> Iterator[np.ndarray]:
+        """Approach from above along the key's angle and close on its bow."""
+        pos, theta = self.grasp_pose(env)
+        yield from move_to(env, pos + (0.0, 0.0, 0.08), top_down(theta), width=PANDA_MAX_WIDTH)
+        yield from move_to(env, pos, speed=0.08)
+        yield from grasp(env, env.scene["lock"], link=self.PULL)
+
+    def expert(self, env):
+        (x, y, grasp_z), yaw = self.grasp_pose(env)
+        yield from self.grasp_key(env)
         # turn back, then correct from the key's measured angle (the grip is compliant, so one turn undershoots)
-        yaw = theta
         for _ in range(4):
             theta, _ = self.key_state(env)
             if abs(math.degrees(theta)) < 0.3 * self.unlock_deg:
@@ -969,7 +992,7 @@ class LiftBottle(Task):
     (y in [-0.10, 0.10]) are random, and so is the bottle's start
     (x in [0.38, 0.46], y in [-0.12, 0.12]; radius 0.028, height 0.13, 0.2 kg).
 
-    Success (predicate version 2), all at once and for 1 s (dwell_calls) in a row:
+    Success (predicate version 2), all at once and for 1 s (dwell_s) in a row:
       - the bottle has been lifted, its base at least 2 cm off the table at some call
         of the episode (version 1 let a bottle dragged along the table pass),
       - the bottle's centre is within 5 mm (xy) of the target, i.e. touching the wall,
@@ -1084,10 +1107,10 @@ class InsertionTask(Task):
     axis with a force limit. If the tip stops short (a jam), it backs off,
     re-servos and pushes again, at most `retries` times.
     """
-    lateral_tol: float = 0.0             # predicate (m, m, cosine, m)
-    depth_min: float = 0.0
+    lateral_tol: float                   # predicate (m, m, cosine, m): every subclass sets them
+    depth_min: float
     min_cos: float = 0.99
-    slip_tol: float = 0.0
+    slip_tol: float
     tip_local = (0.0, 0.0, 0.0)          # object geometry in its body frame
     top_local = (0.0, 0.0, 0.0)
     axis_local = (0.0, 0.0, 1.0)
@@ -1168,7 +1191,7 @@ class InsertHDMI(InsertionTask):
     6 cm above the table at (0.55, 0.12) +- 5 mm in x and y (UniVTAC's
     position noise), yaw 0, so the plug must also be turned to the port.
 
-    Success (predicate version 2), all at once and for 1 s (dwell_calls) in a row:
+    Success (predicate version 2), all at once and for 1 s (dwell_s) in a row:
       - the plug tip's centre is within 5 mm of the port axis,
       - it is at least 5 mm inside the port (full insertion is 10 mm: within 5 mm of fully home),
       - the plug axis is within 8.1 degrees of vertical (cos > 0.99),
@@ -1223,7 +1246,7 @@ class InsertHole(InsertionTask):
     clearance), 6 cm deep, in a 12 x 12 cm block standing on the table, its
     centre at x 0.55 +- 0.02, y 0.12 +- 0.03 (UniVTAC's noise: +-2 cm x, +-3 cm y).
 
-    Success (predicate version 2), all at once and for 1 s (dwell_calls) in a row:
+    Success (predicate version 2), all at once and for 1 s (dwell_s) in a row:
       - the peg's lower end is within 1 cm of the hole axis,
       - it is at least 4 cm below the hole's mouth,
       - the peg axis is within 8.1 degrees of the hole axis (cos > 0.99),
@@ -1262,7 +1285,7 @@ class InsertTube(InsertionTask):
     x 0.55 +- 0.02, y 0.12 +- 0.02, its axis pitched toward the robot by a
     random 15-30 degrees, so the hand must tilt to insert.
 
-    Success (predicate version 2), all at once and for 1 s (dwell_calls) in a row:
+    Success (predicate version 2), all at once and for 1 s (dwell_s) in a row:
       - the tube's lower end is within 5 mm of the slot axis,
       - it is at least 3 cm past the slot's mouth along the axis,
       - the tube axis is within 8.1 degrees of the slot axis (cos > 0.99, "upright" in the slot),
@@ -1308,7 +1331,7 @@ class LiftCan(Task):
     hand 90 degrees about the finger axis, sets it down until table contact and
     lets go.
 
-    Success (predicate version 2), all at once and for 1 s (dwell_calls) in a row:
+    Success (predicate version 2), all at once and for 1 s (dwell_s) in a row:
       - the can's axis is within 8.1 degrees of vertical (|axis . z| > 0.99),
       - its lower end is within 5 mm of the table (it stands on the table),
       - released: no robot link touches it, and it moves slower than 2 cm/s (it stands by itself).
@@ -1582,25 +1605,30 @@ def write_manifest(out_dir: str, manifest: dict) -> None:
 def is_finished(out_dir: str, task: str, row: dict | None) -> bool:
     """A verified demo whose file hashes to its row and opens with the row's frame and call counts.
 
-    Opening it catches a truncated file even when someone rewrote the row's
-    sha256 to match it.
+    Opening it (HDF5 refuses a truncated file at open) catches a truncated
+    file even when someone rewrote the row's sha256 to match it; only the
+    shapes are read, not the images.
     """
+    import h5py
     if not row or not (row.get("success") and row.get("verified")):
         return False
     path = os.path.join(out_dir, task, row.get("file", ""))
     if not (os.path.isfile(path) and oracle.file_sha256(path) == row.get("sha256")):
         return False
     try:
-        ep = load_episode(path)
-    except ValueError:
+        with h5py.File(path, "r") as f:
+            return f["observations/qpos"].shape[0] == row.get("frames") and f["action_calls"].shape[0] == row.get("calls")
+    except (OSError, KeyError):
         return False
-    return len(ep["qpos"]) == row.get("frames") and len(ep["action_calls"]) == row.get("calls")
+
+
+STALE_TEMP = re.compile(r"(episode_\d+\.hdf5|manifest\.json)\.[^.]+\.tmp")   # atomic_write's temp names
 
 
 def remove_stale_temp_files(out_dir: str, task: str, log=print) -> None:
-    """Delete the temp files (`*.tmp`, see atomic_write) a killed recorder left in the task's folder."""
+    """Delete the temp files a killed recorder left in the task's folder (called under the recorder's lock)."""
     folder = os.path.join(out_dir, task)
-    stale = sorted(f for f in os.listdir(folder) if f.endswith(".tmp")) if os.path.isdir(folder) else []
+    stale = sorted(f for f in os.listdir(folder) if STALE_TEMP.fullmatch(f)) if os.path.isdir(folder) else []
     for name in stale:
         os.remove(os.path.join(folder, name))
     if stale:
@@ -1608,10 +1636,25 @@ def remove_stale_temp_files(out_dir: str, task: str, log=print) -> None:
             f"{', ...' if len(stale) > 3 else ''})")
 
 
+def recorder_lock(out_dir: str, task: str):
+    """An exclusive lock on data/<task>/.record.lock for one recorder at a time (released when closed)."""
+    import fcntl
+    folder = os.path.join(out_dir, task)
+    os.makedirs(folder, exist_ok=True)
+    handle = open(os.path.join(folder, ".record.lock"), "w")
+    try:
+        fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        handle.close()
+        raise ValueError(f"{folder}: another recorder is writing this task's demos; wait for it to finish") from None
+    return handle
+
+
 def record(task: str, episodes: list[int], out_dir: str, sim: SimConfig, workers: int = 2) -> dict:
     """Record (or resume) demos of one task with a process pool; shows the running expert success rate."""
     import multiprocessing as mp
     from tqdm import tqdm
+    lock = recorder_lock(out_dir, task)
     manifest = read_manifest(out_dir, task, sim)
     remove_stale_temp_files(out_dir, task)
     todo = [e for e in episodes if not is_finished(out_dir, task, manifest["episodes"].get(str(e)))]
@@ -1641,6 +1684,7 @@ def record(task: str, episodes: list[int], out_dir: str, sim: SimConfig, workers
         if pool:
             pool.close()
             pool.join()
+        lock.close()
     return stats
 
 

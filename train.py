@@ -171,7 +171,8 @@ def demos_digest(manifest: dict, episodes) -> str:
         rows = [(int(e), manifest["episodes"][str(e)]["sha256"]) for e in sorted(episodes)]
     except KeyError as err:
         raise ValueError(f"manifest of {manifest.get('task')!r} has no demo for episode {err}; "
-                         + oracle.record_hint(manifest.get("task", "TASK"), str(err).strip("'"))) from None
+                         + oracle.record_hint(manifest.get("task", "TASK"), str(err).strip("'"),
+                                              sim_config=manifest.get("sim_config"))) from None
     return hashlib.sha256(json.dumps(rows).encode()).hexdigest()
 
 
@@ -345,7 +346,7 @@ def build_optimizer(model: act.ACTPolicy, preset: Preset, arm: str, total: int):
                    "lr": preset.act_lr, "weight_decay": preset.act_wd}]
     else:
         groups = act.param_groups(model, preset.lr, preset.weight_decay, preset.gate_lr)
-    optimizer = torch.optim.AdamW(groups)
+    optimizer = torch.optim.AdamW(groups, fused=True)
     scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lr_lambdas(preset, arm, groups, total))
     return optimizer, scheduler
 

@@ -25,38 +25,22 @@ import pybullet as p
 import sim_tasks as st
 
 
-def hold_still(env):
-    """Keep the last commanded action forever (the loop stops at success or the horizon)."""
-    while True:
-        yield env.last_action.copy()
-
-
 def key_pulled_without_turning(env):
     """Grasp the key at its starting angle and pull straight out, never turning it back."""
-    task = env.task
-    theta, _ = task.key_state(env)
-    x, y = env.scene["xy"]
-    grasp_z = task.lock_top + 0.005 + 2 * task.bow_half[2] - 0.012
-    yield from st.move_to(env, (x, y, grasp_z + 0.08), st.top_down(theta), width=st.PANDA_MAX_WIDTH)
-    yield from st.move_to(env, (x, y, grasp_z), speed=0.08)
-    yield from st.grasp(env, env.scene["lock"], link=task.PULL)
-    yield from st.move_to(env, (x, y, grasp_z + 0.045), speed=0.03)
-    yield from hold_still(env)
+    pos, _ = env.task.grasp_pose(env)
+    yield from env.task.grasp_key(env)
+    yield from st.move_to(env, pos + (0.0, 0.0, 0.045), speed=0.03)
+    yield from st.hold_still(env)
 
 
-def key_jiggled_out(env, rng=None):
+def key_jiggled_out(env):
     """Grasp, then pull while twisting the wrist back and forth by +-10 degrees around the start angle."""
-    task = env.task
-    theta, _ = task.key_state(env)
-    x, y = env.scene["xy"]
-    grasp_z = task.lock_top + 0.005 + 2 * task.bow_half[2] - 0.012
-    yield from st.move_to(env, (x, y, grasp_z + 0.08), st.top_down(theta), width=st.PANDA_MAX_WIDTH)
-    yield from st.move_to(env, (x, y, grasp_z), speed=0.08)
-    yield from st.grasp(env, env.scene["lock"], link=task.PULL)
+    pos, theta = env.task.grasp_pose(env)
+    yield from env.task.grasp_key(env)
     for i in range(30):
         yaw = theta + math.radians(10.0) * (1 if i % 2 else -1)
-        yield from st.move_to(env, (x, y, grasp_z + 0.0015 * (i + 1)), st.top_down(yaw), rot_speed=2.0)
-    yield from hold_still(env)
+        yield from st.move_to(env, pos + (0.0, 0.0, 0.0015 * (i + 1)), st.top_down(yaw), rot_speed=2.0)
+    yield from st.hold_still(env)
 
 
 def bottle_dragged_to_the_wall(env):
@@ -74,7 +58,7 @@ def bottle_dragged_to_the_wall(env):
     yield from st.move_to(env, (tx + 0.01, ty, grasp_z + 0.001), speed=0.03, until=st.contact_with(env, b, s["wall"]))
     yield from st.release(env, width=st.PANDA_MAX_WIDTH, calls=4)
     yield from st.lift(env, 0.08)
-    yield from hold_still(env)
+    yield from st.hold_still(env)
 
 
 def plug_dropped_from_the_hover_point(env):
@@ -86,7 +70,7 @@ def plug_dropped_from_the_hover_point(env):
             break
     yield from st.release(env, width=st.PANDA_MAX_WIDTH, calls=4)
     yield from st.lift(env, 0.05)
-    yield from hold_still(env)
+    yield from st.hold_still(env)
 
 
 def noisy_expert(env, std: float = 0.02, seed: int = 0):
@@ -96,20 +80,20 @@ def noisy_expert(env, std: float = 0.02, seed: int = 0):
         a = a.copy()
         a[:7] += rng.normal(0.0, std, 7).astype(np.float32)
         yield a
-    yield from hold_still(env)
+
+
+RELEASE_WIDTH = 0.07   # m: the experts let go at 0.075-0.08; a grasp's squeeze never commands this wide
 
 
 def calls_after_release(action_calls) -> int | None:
-    """How many policy calls follow the release: the first call, after the grasp closed, that commands a wider gripper.
-
-    None when the gripper never opens again (the insertions and the key hold on).
-    """
+    """How many policy calls follow the release: the first call, after the gripper began to close, whose
+    commanded width is at least RELEASE_WIDTH. None when it never opens again (the insertions and the key)."""
     width = np.asarray(action_calls)[:, 7]
-    closing = np.flatnonzero(np.diff(width) < 0)
+    closing = np.flatnonzero(width < RELEASE_WIDTH)
     if not len(closing):
         return None
-    opening = np.flatnonzero(np.diff(width[closing[0]:]) > 0)
-    return None if not len(opening) else len(width) - (closing[0] + opening[0] + 1) - 1
+    opened = np.flatnonzero(width[closing[0]:] >= RELEASE_WIDTH)
+    return None if not len(opened) else len(width) - (closing[0] + opened[0]) - 1
 
 
 SHORTCUTS = {

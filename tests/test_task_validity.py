@@ -39,25 +39,56 @@ def test_shortcut_fails(envs, task, name):
         assert not ep.success and len(ep.action_calls) == env.horizon, f"{task}: {name}, seed {seed}"
 
 
-def test_unturned_key_stays_in_its_seat(envs):
+def test_shortcuts_reach_what_version_1_counted(envs):
+    """The shortcuts really do the thing version 1 accepted: a bottle at its target that was never lifted,
+    a plug fully in the port but let go, a gripped key pulled on without turning (it stays in its seat)."""
+    env = envs("lift_bottle")
+    st.run_expert(env, 0, render=False, policy=audit.bottle_dragged_to_the_wall(env))
+    pos, _ = env.body_pose(env.scene["bottle"])
+    assert np.linalg.norm(pos[:2] - env.scene["target"]) < env.task.xy_tol and not env.scene["lifted"]
+    env = envs("insert_hdmi")
+    st.run_expert(env, 0, render=False, policy=audit.plug_dropped_from_the_hover_point(env))
+    assert env.task.inserted(env) and not env.finger_contacts(env.scene["held"])
     env = envs("pull_out_key")
     st.run_expert(env, 1, render=False, policy=audit.key_pulled_without_turning(env))
     theta, out = env.task.key_state(env)
-    assert out <= env.task.seat_depth and abs(math.degrees(theta)) > 10.0
+    assert out <= env.task.seat_depth and abs(math.degrees(theta)) > 10.0   # the fingers slid up off the bow
 
 
-def test_lock_holds_under_random_actions(envs):
-    """Random joint targets over the whole range: the key never leaves the lock's free space or its joint ranges."""
+def test_lock_holds_a_gripped_key_under_random_wrist_motion(envs):
+    """Grip the key, then random joint targets around the grip while pulling up: it never leaves the lock's
+    free space or its joint ranges (pybullet's joint limits alone let it turn to 4.4 rad here)."""
     env, task = envs("pull_out_key"), st.TASKS["pull_out_key"]
     rng = np.random.default_rng(0)
-    lo, hi = np.array(st.IK_LOWER[:7]), np.array(st.IK_UPPER[:7])
     env.reset(3, render=False)
-    for _ in range(60):
-        env.step(np.append(rng.uniform(lo, hi), rng.uniform(0.0, 0.08)).astype(np.float32), render=False)
+    theta0, _ = task.key_state(env)
+    for a in task.grasp_key(env):
+        env.step(a, render=False)
+    grip, moved = env.last_action.copy(), 0.0
+    for i in range(60):
+        a = grip.copy()
+        a[:7] += rng.normal(0.0, 0.15, 7)
+        a[1] -= 0.004 * i                                        # shoulder back: the hand rises, pulling
+        env.step(a, render=False)
         theta, out = task.key_state(env)
         assert abs(theta) <= task.turn_limit and 0.0 <= out <= task.pull_limit
         assert out <= task.seat_depth or abs(math.degrees(theta)) <= task.unlock_deg + 1e-9
-    assert not env.success()
+        moved = max(moved, abs(theta - theta0))
+    assert math.degrees(moved) > 2.0 and not env.success()      # the wrist really worked the key
+
+
+def test_fingers_twisting_a_seated_key_do_not_sink_into_it(envs):
+    """The lock's stops are joint limits the solver pushes back with, not only a put-back of the key:
+    twisting +-10 degrees while pulling (seed 0) sank the fingers 3.0 mm into the bow with the put-back
+    alone, 0.8 mm with the limits (the gel saturates at 1.5 mm)."""
+    env = envs("pull_out_key")
+    env.reset(0, render=False)
+    deepest = 0.0
+    for a, _ in zip(audit.key_jiggled_out(env), range(100)):
+        env.step(a, render=False)
+        pts = p.getContactPoints(env.robot, env.scene["lock"], linkIndexB=env.task.PULL, physicsClientId=env.client)
+        deepest = max([deepest] + [-pt[8] for pt in pts])
+    assert 0.0 < deepest < 0.0025
 
 
 @pytest.mark.parametrize("name", ALL_TASKS)
@@ -78,34 +109,35 @@ def test_success_needs_the_predicate_for_the_whole_dwell(envs):
     env = envs("put_shelf")
     env.reset(0, render=False)
     expert = env.task.expert(env)
-    while not env.predicate():
+    while not env.predicate() and env.calls < env.horizon:
         env.step(next(expert), render=False)
+    assert env.predicate()
     first = env.calls
-    for _ in range(env.task.dwell_calls // 2):
+    for _ in range(env.dwell_calls // 2):
         env.step(next(expert), render=False)
         assert env.predicate() and not env.success()
     bottle, target = env.scene["bottle"], env.scene["target"]
-    p.resetBasePositionAndOrientation(bottle, (target + (0.0, 0.04, 0.0)).tolist(), (0, 0, 0, 1),
-                                      physicsClientId=env.client)                 # knocked 4 cm sideways
+    p.resetBasePositionAndOrientation(bottle, (target - (0.03, 0.0, 0.0)).tolist(), (0, 0, 0, 1),
+                                      physicsClientId=env.client)                 # 3 cm out toward the opening
     env.step(env.last_action, render=False)
     assert env.streak == 0 and not env.success()
     p.resetBasePositionAndOrientation(bottle, target.tolist(), (0, 0, 0, 1), physicsClientId=env.client)
-    while not env.success():
+    while not env.success() and env.calls < env.horizon:
         env.step(env.last_action, render=False)
-    assert env.calls - first > env.task.dwell_calls + env.task.dwell_calls // 2
-    assert env.streak == env.task.dwell_calls
+    assert env.calls - first > env.dwell_calls + env.dwell_calls // 2
+    assert env.streak == env.dwell_calls
 
 
 def test_demo_ends_when_the_success_has_persisted(envs):
     env = envs("insert_hole")
     ep = st.run_expert(env, 0, render=False)
-    assert ep.success and env.streak == env.task.dwell_calls
+    assert ep.success and env.streak == env.dwell_calls
     env.reset(0, render=False)
     held = []
     for a in ep.action_calls:
         env.step(a, render=False)
         held.append(env.predicate())
-    assert all(held[-env.task.dwell_calls:]) and not all(held[-env.task.dwell_calls - 1:])
+    assert all(held[-env.dwell_calls:]) and not all(held[-env.dwell_calls - 1:])
 
 
 def test_object_supported_by_the_hand_is_not_released(envs):
@@ -140,14 +172,15 @@ def test_lift_bottle_target_changes_the_head_camera_image(envs):
 
 @pytest.mark.parametrize("name", RELEASE_TASKS)
 def test_demos_go_on_after_the_release(envs, name):
-    """The release is not the demo's last action: the expert lets go, retreats and holds for the dwell.
+    """The release is not the demo's last action: the expert lets go and retreats while the dwell runs.
 
     The predicate can hold from the release call itself, so at least dwell_calls - 1 calls follow it.
     """
+    env = envs(name)
     for seed in (0, 1):
-        ep = st.run_expert(envs(name), seed, render=False)
+        ep = st.run_expert(env, seed, render=False)
         after = audit.calls_after_release(ep.action_calls)
-        assert ep.success and after is not None and after >= st.DWELL_CALLS - 1, f"{name} seed {seed}: {after}"
+        assert ep.success and after is not None and after >= env.dwell_calls - 1, f"{name} seed {seed}: {after}"
 
 
 def test_a_knocked_off_object_lands_on_the_floor(envs):
@@ -197,6 +230,9 @@ def test_bad_command_lines_get_one_line_errors(capsys):
     assert st.main(["--task", "put_shelf", "--episodes", "5-2", "--out", "/nonexistent"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 2 and "image_size (0, 0)" in err[0] and "reversed" in err[1] and "2-5" in err[1]
+    import evaluate
+    assert evaluate.main(["--task", "put_shelf", "--max-calls", "5", "--conditions", "act"]) == 2
+    assert "persist 10 calls" in capsys.readouterr().err
     run = subprocess.run([sys.executable, "train.py", "--arm", "act", "--workers", "0", "--data", "/nonexistent"],
                          cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert run.returncode != 0 and "--workers 0" in run.stderr.strip().splitlines()[-1]
@@ -210,3 +246,6 @@ def test_hint_after_a_missing_demo_names_the_preset(tmp_path):
     with pytest.raises(ValueError) as err:
         train.load_demos(data, "put_shelf", [0, 1], smoke)
     assert "episode 1" in str(err.value) and "--preset smoke" in str(err.value)
+    with pytest.raises(ValueError) as err:                            # the oracle's pairing: the manifest's sizes
+        oracle.load_reference(data, "put_shelf", 1, 1001)
+    assert "--image-size 32 32 --tactile-size 32 32" in str(err.value)

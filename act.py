@@ -334,20 +334,33 @@ class ACTPolicy(nn.Module):
         return policy
 
     # -- memory ----------------------------------------------------------------
-    def current_memory(self, qpos: Tensor, images: dict[str, Tensor]) -> tuple[Tensor, Tensor, Tensor]:
-        """-> proprio token q (B, D), M_current (B, M, D) = [camera tokens..., tactile tokens], its pos (M, D)."""
-        tokens, pos = [], []
+    def encode_current(self, images: dict[str, Tensor]) -> tuple[Tensor, tuple[tuple[int, int], ...]]:
+        """-> M_current (B, M, D) = [camera tokens..., tactile tokens] and each camera's feature grid (h, w)."""
+        tokens, grids = [], []
         for name, enc in self.current_cams.items():
             f = enc(images[name])                                               # (B, D, h, w)
             tokens.append(f.flatten(2).transpose(1, 2))                         # (B, h*w, D)
-            pos.append(sine_pos_2d(f.shape[-2], f.shape[-1], f.shape[1], f.device))
+            grids.append(tuple(f.shape[-2:]))
         if self.current_tacs:
             tokens.append(torch.stack([enc(images[n]) for n, enc in self.current_tacs.items()], dim=1))  # (B, T, D)
-            pos.append(self.tactile_pos.weight)
-        return self.state_proj(qpos), torch.cat(tokens, dim=1), torch.cat(pos, dim=0)
+        return torch.cat(tokens, dim=1), tuple(grids)
+
+    def current_pos(self, grids: tuple[tuple[int, int], ...], device: torch.device) -> Tensor:
+        """Positions of M_current (M, D): a 2-D sine grid per camera, the learned tactile positions."""
+        d = self.cfg.hidden_dim
+        pos = [sine_pos_2d(h, w, d, device) for h, w in grids]
+        return torch.cat(pos + ([self.tactile_pos.weight] if self.current_tacs else []), dim=0)
+
+    def current_memory(self, qpos: Tensor, images: dict[str, Tensor],
+                       current: tuple[Tensor, tuple] | None = None) -> tuple[Tensor, Tensor, Tensor]:
+        """-> proprio token q (B, D), M_current (B, M, D), its pos (M, D). `current` = encode_current's output
+        computed beforehand: the AFM family's frozen encoders map a frame to the same tokens at every step
+        (the positions are still computed here: the tactile ones train)."""
+        tokens, grids = self.encode_current(images) if current is None else current
+        return self.state_proj(qpos), tokens, self.current_pos(grids, qpos.device)
 
     def memory(self, qpos: Tensor, images: dict[str, Tensor], latent: Tensor,
-               slots: Tensor | None) -> tuple[Tensor, Tensor]:
+               slots: Tensor | None, current: tuple[Tensor, tuple] | None = None) -> tuple[Tensor, Tensor]:
         """ACT encoder input and positions. -> (B, S, D), (S, D).
 
         Baseline: [latent, q, M_current]. AFM family, Eq. 11: [z0 + s1, q, s2, ..., s12, M_current].
@@ -355,7 +368,7 @@ class ACTPolicy(nn.Module):
         s1 rides on the latent position, s2..s12 carry position 0, and each slot's
         identity is in its content (own query, own anchor, own route).
         """
-        q, current, current_pos = self.current_memory(qpos, images)
+        q, current, current_pos = self.current_memory(qpos, images, current)
         lp = self.latent_proprio_pos.weight                                       # (2, D)
         if slots is None:
             return (torch.cat([latent[:, None], q[:, None], current], dim=1),
@@ -393,9 +406,18 @@ class ACTPolicy(nn.Module):
                              f"bool; got mask {future['mask'].dtype} {B_N}")
         return self.future(future)
 
-    def _check(self, qpos: Tensor, images: dict[str, Tensor]) -> None:
+    def _check(self, qpos: Tensor, images: dict[str, Tensor], current: tuple[Tensor, tuple] | None) -> None:
         if qpos.ndim != 2 or qpos.shape[1] != self.cfg.state_dim:
             raise ValueError(f"qpos must be (B, {self.cfg.state_dim}), got {tuple(qpos.shape)}")
+        if current is not None:
+            if self.arm == "act":
+                raise ValueError("arm 'act' trains its current encoders: pass images, not precomputed current tokens")
+            tokens, grids = current
+            expect = sum(h * w for h, w in grids) + len(self.cfg.tactile)
+            if tokens.ndim != 3 or tokens.shape[0] != qpos.shape[0] or tokens.shape[1] != expect:
+                raise ValueError(f"current must be encode_current's (tokens (B, {expect}, D), grids {grids}); "
+                                 f"got tokens {tuple(tokens.shape)}")
+            return
         for name in self.cfg.streams:
             if name not in images:
                 raise ValueError(f"images is missing {name!r}; the policy reads {list(self.cfg.streams)}")
@@ -407,13 +429,15 @@ class ACTPolicy(nn.Module):
     # -- forward / loss --------------------------------------------------------
     def forward(self, qpos: Tensor, images: dict[str, Tensor], actions: Tensor | None = None,
                 is_pad: Tensor | None = None, future: dict[str, Tensor] | None = None,
-                future_streams: dict[str, Tensor] | None = None, forced_zero: bool = False) -> dict:
+                future_streams: dict[str, Tensor] | None = None, forced_zero: bool = False,
+                current: tuple[Tensor, tuple] | None = None) -> dict:
         """-> {'a_hat': (B, chunk, A), 'mu', 'logvar': (B, latent) or None, 'future_info': dict or None}.
 
         Baseline: with actions the CVAE posterior gives z (training), without them z = 0.
-        AFM family: z = 0 always; actions are accepted and ignored, so one training loop serves every arm.
+        AFM family: z = 0 always; actions are accepted and ignored, so one training loop serves every arm;
+        `current` (encode_current's tokens and grids) may replace `images`: its encoders are frozen.
         """
-        self._check(qpos, images)
+        self._check(qpos, images, current)
         B, dev = qpos.shape[0], qpos.device
         mu = logvar = info = slots = None
         if self.arm == "act":
@@ -428,7 +452,7 @@ class ACTPolicy(nn.Module):
         else:
             z = torch.zeros(B, self.cfg.latent_dim, device=dev)                  # CVAE disabled: z = 0 always
             slots, info = self.future_slots(B, dev, future, future_streams, forced_zero)
-        mem, pos = self.memory(qpos, images, self.latent_out_proj(z), slots)
+        mem, pos = self.memory(qpos, images, self.latent_out_proj(z), slots, current)
         mem = self.encoder(mem, pos)
         tgt = torch.zeros(B, self.cfg.chunk_size, self.cfg.hidden_dim, device=dev)   # DETR: zero targets
         hs = self.decoder(tgt, mem, self.query_embed.weight[None], pos)          # (B, chunk, D)

@@ -796,15 +796,15 @@ def run_jobs(jobs: list[Job], cfg: EvalConfig) -> list[tuple[Job, RolloutResult]
 
 
 def evaluate(tasks: Sequence[str], conditions: Sequence[str], episodes: Sequence[int] | None,
-             cfg: EvalConfig, log=print) -> list[RolloutResult]:
+             cfg: EvalConfig, log=print, split: str = "eval") -> list[RolloutResult]:
     """Run every missing rollout of tasks x conditions x episodes, append each line, regenerate the tables.
 
     Everything is checked for every task before the first rollout starts, so
     a bad checkpoint or mapping costs nothing. episodes=None: each task's
-    evaluation split (50-99). Returns the rollouts recorded now.
+    episodes of `split` (eval: 50-99). Returns the rollouts recorded now.
     """
     jobs = [j for task in tasks for j in plan_task(
-        task, conditions, list(train.split_episodes(task)["eval"] if episodes is None else episodes), cfg)]
+        task, conditions, list(train.split_episodes(task)[split] if episodes is None else episodes), cfg)]
     if cfg.gif:   # the first episode of the first condition (replayed, not re-recorded, if already done)
         jobs[0] = dataclasses.replace(jobs[0], gif=cfg.gif, gif_scale=cfg.gif_scale)
     todo = [j for j in jobs if j.record or j.gif]
@@ -847,7 +847,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--task", default=None,
                         help="task name, comma list, or 'all' (default: put_shelf; with --tables-only: all)")
     parser.add_argument("--conditions", default=",".join(CONDITIONS), help="comma list of Table 1 conditions")
-    parser.add_argument("--episodes", default=None, help="evaluation episodes, e.g. 50-99 (default: the task's split)")
+    parser.add_argument("--episodes", default=None, help="episodes, e.g. 50-99 (default: the task's --split)")
+    parser.add_argument("--split", default="eval", choices=("train", "dev", "eval"),
+                        help="eval: 50-99 (the tables); dev: 100-119 (+40-49 Put Shelf) for recipe choices; "
+                             "train: the training seeds. Other than eval, results go to RESULTS/<split>/")
     parser.add_argument("--preset", default=EvalConfig.preset, choices=sorted(train.PRESETS))
     parser.add_argument("--data", default=EvalConfig.data, help="demo folder (manifest seeds, oracle frames)")
     parser.add_argument("--runs", default=EvalConfig.runs, help="checkpoints: RUNS/<preset>/<task>/<arm>/final.pt")
@@ -884,10 +887,11 @@ def main(argv: Sequence[str] | None = None) -> int:
             write_reference_strip(args.fig2, args.data, tasks[0], episode, args.preset)
             print(f"wrote {args.fig2} ({tasks[0]}, episode {episode})")
             return 0
-        cfg = EvalConfig(args.preset, args.data, args.runs, args.results, args.workers, args.max_calls, args.gif)
+        results = args.results if args.split == "eval" else os.path.join(args.results, args.split)
+        cfg = EvalConfig(args.preset, args.data, args.runs, results, args.workers, args.max_calls, args.gif)
         episodes = sim_tasks.parse_episodes(args.episodes) if args.episodes else None
-        evaluate(tasks, parse_conditions(args.conditions), episodes, cfg)
-        print(open(os.path.join(args.results, "table1.md")).read())
+        evaluate(tasks, parse_conditions(args.conditions), episodes, cfg, split=args.split)
+        print(open(os.path.join(results, "table1.md")).read())
     except (ValueError, FileNotFoundError) as err:
         print(f"evaluate.py: {err}", file=sys.stderr)
         return 2

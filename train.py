@@ -46,11 +46,18 @@ TASK_NAMES = tuple(sim_tasks.TASKS)   # registered in the paper's Table 1 row or
 ARMS = act.ARMS                        # act = UniVTAC-ACT*, then the AFM family
 
 
-def split_episodes(task: str) -> dict[str, range]:
-    """Sec. IV-A: Put Shelf trains on 0-39 (40-49 dev); the others on 0-49; all evaluate on 50-99."""
+DEV_EPISODES = list(range(100, 120))   # not in the paper: every task's development episodes for recipe choices
+
+
+def split_episodes(task: str) -> dict[str, list[int]]:
+    """Sec. IV-A: Put Shelf trains on 0-39 (40-49 dev); the others on 0-49; all evaluate on 50-99.
+
+    Our addition: episodes 100-119 are every task's development split (Put Shelf's also keeps 40-49), so
+    that recipes and settings are chosen without touching the evaluation episodes 50-99.
+    """
     if task == "put_shelf":
-        return {"train": range(0, 40), "dev": range(40, 50), "eval": range(50, 100)}
-    return {"train": range(0, 50), "dev": range(0), "eval": range(50, 100)}
+        return {"train": list(range(0, 40)), "dev": list(range(40, 50)) + DEV_EPISODES, "eval": list(range(50, 100))}
+    return {"train": list(range(0, 50)), "dev": DEV_EPISODES, "eval": list(range(50, 100))}
 
 
 # ----------------------------------------------------------------------------- presets
@@ -262,14 +269,17 @@ def preprocess(qpos: np.ndarray, images: dict[str, np.ndarray], stats: dict) -> 
 
 
 def make_batch(demos: list[Demo], items: list[tuple[int, int]], streams: tuple[str, ...], stats: dict,
-               chunk: int, ocfg: oracle.OracleConfig | None, encoded: list[dict] | None = None) -> dict:
+               chunk: int, ocfg: oracle.OracleConfig | None, encoded: list[dict] | None = None,
+               current: tuple[list[torch.Tensor], tuple] | None = None) -> dict:
     """Current observation at frame t, the chunk of policy-call actions from call 2t, and (AFM/IFM) the oracle.
 
     Actions past the demo's last call are padding (is_pad True): masked out of
     the L1 (Eq. 12). `ocfg=None` builds no future at all (baseline and
     Zero-Train never read future frames). With `encoded` (frozen future
     encoders, see `encode_demos`) the future comes as gathered features
-    ('future_streams') instead of images.
+    ('future_streams') instead of images; with `current` (the AFM family's
+    frozen current encoders, see `encode_current_demos`) the current
+    observation's tokens ('current') replace its images.
     """
     actions, is_pad, windows = [], [], []
     for i, t in items:
@@ -281,10 +291,14 @@ def make_batch(demos: list[Demo], items: list[tuple[int, int]], streams: tuple[s
         if ocfg is not None:
             windows.append(oracle.sample_window(t, d.T, ocfg))        # Eq. 1 with tau_ref = t
     qpos, images = preprocess(np.stack([demos[i].qpos[t] for i, t in items]),
-                              {n: np.stack([demos[i].images[n][t] for i, t in items]) for n in streams}, stats)
+                              {n: np.stack([demos[i].images[n][t] for i, t in items])
+                               for n in (streams if current is None else ())}, stats)
     batch = {"qpos": qpos, "images": images,
              "actions": torch.from_numpy(np.stack(actions)).float(),
              "is_pad": torch.from_numpy(np.stack(is_pad))}
+    if current is not None:
+        tokens, grids = current
+        batch["current"] = (torch.stack([tokens[i][t] for i, t in items]), grids)
     if ocfg is None:
         return batch
     future = {"phase": torch.from_numpy(np.stack([w[1] for w in windows])),
@@ -308,6 +322,19 @@ def encode_demos(model: act.ACTPolicy, demos: list[Demo]) -> list[dict[str, torc
     names = model.future.encoders.stream_names
     return [{m: x[0] for m, x in model.future.encode_frames({n: image_tensor(d.images[n])[None] for n in names}).items()}
             for d in demos]
+
+
+@torch.no_grad()
+def encode_current_demos(model: act.ACTPolicy, demos: list[Demo]) -> tuple[list[torch.Tensor], tuple]:
+    """M_current once over every training frame, for the AFM family: per demo (T, M, D), and the camera grids.
+
+    Exact: the current encoders are frozen there (frozen batch norm, no dropout),
+    so a frame maps to the same tokens at every step. Only while no augmentation
+    touches the current images; an augmented view would need its own tokens.
+    """
+    dev = next(model.parameters()).device
+    out = [model.encode_current({n: image_tensor(d.images[n]).to(dev) for n in model.cfg.streams}) for d in demos]
+    return [tokens.cpu() for tokens, _ in out], out[0][1]
 
 
 # ----------------------------------------------------------------------------- model, optimiser, schedule
@@ -443,7 +470,9 @@ def init_dist() -> Dist:
 def to_device(batch, device: torch.device):
     if isinstance(batch, dict):
         return {k: to_device(v, device) for k, v in batch.items()}
-    return batch.to(device, non_blocking=True)
+    if isinstance(batch, tuple):
+        return tuple(to_device(v, device) for v in batch)
+    return batch.to(device, non_blocking=True) if isinstance(batch, torch.Tensor) else batch
 
 
 def batch_layout(preset: Preset, arm: str, world: int) -> tuple[int, int]:
@@ -511,6 +540,7 @@ def train(arm: str, task: str, preset: Preset, data_dir: str, runs: str, seed: i
     ocfg = oracle.OracleConfig(n_future=preset.n_future) if arm in ("afm", "ifm") else None
     streams = model.cfg.streams
     encoded = encode_demos(model, demos) if ocfg is not None and not preset.train_future_encoders else None
+    current = encode_current_demos(model, demos) if arm != "act" else None
     log_path = os.path.join(out_dir, "log.jsonl")
     if dd.main:
         trim_log(log_path, start)
@@ -525,11 +555,11 @@ def train(arm: str, task: str, preset: Preset, data_dir: str, runs: str, seed: i
         total = 0.0
         for k in range(accum):
             batch = to_device(make_batch(demos, mine[k * micro:(k + 1) * micro], streams, norm,
-                                         preset.chunk, ocfg, encoded), dd.device)
+                                         preset.chunk, ocfg, encoded, current), dd.device)
             sync = k == accum - 1
             with (net.no_sync() if dd.world > 1 and not sync else contextlib.nullcontext()):
                 out = net(batch["qpos"], batch["images"], batch["actions"], batch["is_pad"], batch.get("future"),
-                          batch.get("future_streams"))
+                          batch.get("future_streams"), current=batch.get("current"))
                 losses = model.loss(out, batch["actions"], batch["is_pad"])
                 (losses["loss"] / accum).backward()
             total += losses["loss"].item() / accum
@@ -625,9 +655,10 @@ def run_task(args: argparse.Namespace, preset: Preset, task: str, arms: tuple[st
     torchrun = int(os.environ.get("WORLD_SIZE", "1")) > 1
     if args.episodes:
         episodes = needed = sim_tasks.parse_episodes(args.episodes)
-    else:   # the training split and the evaluation oracles, so evaluate.py finds its demos too
-        episodes = list(split_episodes(task)["train"])
-        needed = sorted(set(episodes) | set(split_episodes(task)["eval"]))
+    else:   # the training split, the development and evaluation oracles, so evaluate.py finds its demos too
+        splits = split_episodes(task)
+        episodes = splits["train"]
+        needed = sorted(set(episodes) | set(splits["dev"]) | set(splits["eval"]))
     if not torchrun:
         ensure_demos(task, preset, args.data, needed, args.workers)
     base = os.path.join(run_dir(args.runs, preset.name, task, "act"), "final.pt")

@@ -202,6 +202,23 @@ def test_frozen_future_encoders_are_encoded_once_and_stay_frozen(trained, tmp_pa
         a = model(by_image["qpos"], by_image["images"], future=by_image["future"])["a_hat"]
         b = model(by_feature["qpos"], by_feature["images"], future_streams=by_feature["future_streams"])["a_hat"]
     torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-5)
+    with torch.no_grad():                                          # the current tokens cached per frame, too
+        by_cache = train.make_batch(demos, items, streams, stats, frozen.chunk, ocfg, train.encode_demos(model, demos),
+                                    train.encode_current_demos(model, demos))
+        c = model(by_cache["qpos"], by_cache["images"], future_streams=by_cache["future_streams"],
+                  current=by_cache["current"])["a_hat"]
+    assert not by_cache["images"]                                  # no image is even converted
+    torch.testing.assert_close(a, c, rtol=1e-4, atol=1e-5)
+    grads = []                                                     # and the same gradients, tactile positions included
+    for batch in (by_image, by_cache):
+        model.zero_grad()
+        out = model(batch["qpos"], batch["images"], batch["actions"], batch["is_pad"],
+                    future_streams=by_feature["future_streams"], current=batch.get("current"))
+        model.loss(out, batch["actions"], batch["is_pad"])["loss"].backward()
+        grads.append({n: q.grad.clone() for n, q in model.named_parameters() if q.grad is not None})
+    assert grads[0].keys() == grads[1].keys() and "tactile_pos.weight" in grads[1]
+    for n in grads[0]:
+        torch.testing.assert_close(grads[0][n], grads[1][n], rtol=1e-4, atol=1e-6, msg=n)
     os.makedirs(tmp_path / "smoke" / TASK / "act")
     os.link(base, tmp_path / "smoke" / TASK / "act" / "final.pt")
     final = train.train("afm", TASK, frozen, data, str(tmp_path), episodes=EPISODES, log=lambda *_: None)
@@ -215,3 +232,13 @@ def test_frozen_future_encoders_are_encoded_once_and_stay_frozen(trained, tmp_pa
     init = act.ACTPolicy.from_baseline(train.policy_from_checkpoint(train.load_checkpoint(base)), "afm",
                                        train.afm_config(frozen, "afm"))
     assert not torch.equal(after["future.reader.slots"], init.future.reader.slots.detach())  # the reader trained
+
+
+def test_development_split_never_overlaps_training_or_evaluation():
+    """Recipes are chosen on dev episodes (100-119, Put Shelf also 40-49), never on the evaluation episodes."""
+    for task in train.TASK_NAMES:
+        s = train.split_episodes(task)
+        assert set(train.DEV_EPISODES) <= set(s["dev"])
+        assert not set(s["dev"]) & set(s["train"]) and not set(s["dev"]) & set(s["eval"])
+        assert not set(s["train"]) & set(s["eval"]) and s["eval"] == list(range(50, 100))
+    assert train.split_episodes("put_shelf")["dev"][:10] == list(range(40, 50))

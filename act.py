@@ -68,6 +68,7 @@ class ACTConfig:
     tactile: tuple[str, ...] = ("tac_left", "tac_right")  # first = L, second = R in the AFM family
     camera_weights: str | None = None   # torchvision resnet18 state_dict read when a baseline is built; None = random
     tactile_weights: str | None = None  # UniVTAC uses tactile-reconstruction weights; we have none: random
+    backbone_norm: str = "frozen_bn"    # ResNet-18 normalisation: ACT's FrozenBatchNorm2d, or "group" (GroupNorm)
 
     def __post_init__(self) -> None:
         self.cameras, self.tactile = tuple(self.cameras), tuple(self.tactile)   # JSON round trips give lists
@@ -87,6 +88,8 @@ class ACTConfig:
             raise ValueError("ACTConfig.kl_weight and temporal_agg_decay must be >= 0")
         if not self.cameras:
             raise ValueError("ACTConfig.cameras is empty: give at least one camera, e.g. ('cam_high',)")
+        if self.backbone_norm not in BACKBONE_NORMS:
+            raise ValueError(f"ACTConfig.backbone_norm={self.backbone_norm!r}: use one of {', '.join(BACKBONE_NORMS)}")
         names = self.cameras + self.tactile
         if len(set(names)) != len(names):
             raise ValueError(f"ACTConfig stream names must be distinct, got cameras={self.cameras} "
@@ -99,7 +102,15 @@ class ACTConfig:
 
 # ---------------------------------------------------------------------------- encoders
 
-def resnet18_trunk(weights: str | None) -> nn.Sequential:
+def group_norm(channels: int) -> nn.GroupNorm:
+    """GroupNorm with 16 channels per group, as Diffusion Policy's from-scratch ResNet-18."""
+    return nn.GroupNorm(channels // 16, channels)
+
+
+BACKBONE_NORMS = {"frozen_bn": FrozenBatchNorm2d, "group": group_norm}
+
+
+def resnet18_trunk(weights: str | None, norm: str = "frozen_bn") -> nn.Sequential:
     """torchvision ResNet-18 up to layer4 (512 channels, stride 32) with frozen batch norm (ACT/DETR).
 
     FrozenBatchNorm2d keeps its statistics and affine as buffers: they never
@@ -107,15 +118,18 @@ def resnet18_trunk(weights: str | None) -> nn.Sequential:
     weights it is the identity, which keeps feature scales moderate here
     (measured std about 1.6 at layer4 on 64x64 inputs). Unlike DETR we train the
     stem and layer1 in the baseline too: random low-level filters are no prior
-    worth keeping.
+    worth keeping. norm="group" swaps in GroupNorm, which normalises whatever
+    the weights (frozen batch norm from random weights normalises nothing);
+    a weights file then loads without its batch-norm statistics.
     """
-    net = torchvision.models.resnet18(weights=None, norm_layer=FrozenBatchNorm2d)
+    net = torchvision.models.resnet18(weights=None, norm_layer=BACKBONE_NORMS[norm])
     if weights is not None:
         if not os.path.isfile(weights):
             raise FileNotFoundError(f"backbone weights file {weights!r} not found: give a torchvision resnet18 "
                                     "state_dict (.pth) or None for random weights")
+        stats = ("running_mean", "running_var", "num_batches_tracked") if norm == "group" else ()
         state = {k: v for k, v in torch.load(weights, map_location="cpu", weights_only=True).items()
-                 if not k.startswith("fc.")}
+                 if not k.startswith("fc.") and not k.endswith(stats)}
         missing, unexpected = net.load_state_dict(state, strict=False)
         missing = [k for k in missing if not k.startswith("fc.")]
         if missing or unexpected:
@@ -139,10 +153,10 @@ class ImageNorm(nn.Module):
 class CameraEncoder(nn.Module):
     """ResNet-18 -> 1x1 conv to hidden: spatial tokens (ACT's image path)."""
 
-    def __init__(self, hidden_dim: int, weights: str | None = None):
+    def __init__(self, hidden_dim: int, weights: str | None = None, norm: str = "frozen_bn"):
         super().__init__()
         self.norm = ImageNorm()
-        self.backbone = resnet18_trunk(weights)
+        self.backbone = resnet18_trunk(weights, norm)
         self.proj = nn.Conv2d(512, hidden_dim, kernel_size=1)
 
     def forward(self, img: Tensor) -> Tensor:             # (B, 3, H, W) -> (B, D, H/32, W/32)
@@ -152,10 +166,10 @@ class CameraEncoder(nn.Module):
 class TactileEncoder(nn.Module):
     """ResNet-18 -> global average pool -> linear: ONE token per sensor (as UniVTAC)."""
 
-    def __init__(self, hidden_dim: int, weights: str | None = None):
+    def __init__(self, hidden_dim: int, weights: str | None = None, norm: str = "frozen_bn"):
         super().__init__()
         self.norm = ImageNorm()
-        self.backbone = resnet18_trunk(weights)
+        self.backbone = resnet18_trunk(weights, norm)
         self.proj = nn.Linear(512, hidden_dim)
 
     def forward(self, img: Tensor) -> Tensor:             # (B, 3, h, w) -> (B, D)
@@ -287,9 +301,10 @@ class ACTPolicy(nn.Module):
         d = cfg.hidden_dim
         build_weights = arm == "act"     # the AFM family gets its encoders from the baseline, not from a file
         self.current_cams = nn.ModuleDict(
-            {n: CameraEncoder(d, cfg.camera_weights if build_weights else None) for n in cfg.cameras})
+            {n: CameraEncoder(d, cfg.camera_weights if build_weights else None, cfg.backbone_norm) for n in cfg.cameras})
         self.current_tacs = nn.ModuleDict(
-            {n: TactileEncoder(d, cfg.tactile_weights if build_weights else None) for n in cfg.tactile})
+            {n: TactileEncoder(d, cfg.tactile_weights if build_weights else None, cfg.backbone_norm)
+             for n in cfg.tactile})
         self.state_proj = nn.Linear(cfg.state_dim, d)
         self.latent_out_proj = nn.Linear(cfg.latent_dim, d)     # z = 0 gives z0 = its bias (Eq. 11)
         self.latent_proprio_pos = nn.Embedding(2, d)             # learned positions of the latent and proprio tokens

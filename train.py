@@ -79,6 +79,7 @@ class Preset:
     dropout: float = 0.1
     latent: int = 32
     kl_weight: float = 10.0
+    backbone_norm: str = "frozen_bn"  # ACT's FrozenBatchNorm2d in every ResNet-18; "group" = GroupNorm (act.BACKBONE_NORMS)
     # oracle (Sec. III-A): at most N future frames per stream
     n_future: int = 100
     future_chunk: int = 8           # future frames encoded per pass: memory only, same outputs
@@ -142,6 +143,7 @@ WHY = {  # printed beside each deviation when a run starts
     "micro_batch": "memory only: the effective batch is unchanged",
     "lr": "4x fewer steps than the paper",
     "gate_lr": "4x fewer steps: lets the gates travel as far as in the paper's 2000 steps",
+    "backbone_norm": "from random weights frozen batch norm normalises nothing; GroupNorm does (Diffusion Policy)",
     "diag_every": "shorter run",
     "ckpt_every": "shorter run, resumable more often",
 }
@@ -348,7 +350,7 @@ def act_config(preset: Preset, task: str) -> act.ACTConfig:
     return act.ACTConfig(chunk_size=preset.chunk, hidden_dim=preset.hidden, n_heads=preset.heads,
                          enc_layers=preset.enc_layers, dec_layers=preset.dec_layers, dim_feedforward=preset.ff,
                          dropout=preset.dropout, latent_dim=preset.latent, kl_weight=preset.kl_weight,
-                         cameras=cameras_of(task))
+                         cameras=cameras_of(task), backbone_norm=preset.backbone_norm)
 
 
 def afm_config(preset: Preset, arm: str) -> afm.AFMConfig:
@@ -647,7 +649,27 @@ def parse_args(argv=None) -> argparse.Namespace:
     ap.add_argument("--resume", action="store_true", help="continue from RUNS/.../resume.pt")
     ap.add_argument("--workers", type=int, default=max(1, min(2, os.cpu_count() or 1)),
                     help="recorder processes if demos must be recorded first")
+    ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
+                    help="override a preset field for a recipe trial, e.g. --set backbone_norm=group "
+                         "(printed with the deviations, stored in the checkpoint; give such runs their own --runs)")
     return ap.parse_args(argv)
+
+
+def override(preset: Preset, assignments: list[str]) -> Preset:
+    """The preset with FIELD=VALUE overrides (VALUE read as JSON, else as a string), for recipe trials."""
+    fields = {f.name: f for f in dataclasses.fields(Preset)}
+    changes = {}
+    for item in assignments:
+        name, eq, text = item.partition("=")
+        if not eq or name not in fields or name == "name":
+            raise ValueError(f"--set {item!r}: expected FIELD=VALUE with FIELD one of "
+                             f"{', '.join(n for n in fields if n != 'name')}")
+        try:
+            value = json.loads(text)
+        except json.JSONDecodeError:
+            value = text
+        changes[name] = tuple(value) if isinstance(value, list) else value
+    return dataclasses.replace(preset, **changes)
 
 
 def run_task(args: argparse.Namespace, preset: Preset, task: str, arms: tuple[str, ...]) -> None:
@@ -674,7 +696,7 @@ def run_task(args: argparse.Namespace, preset: Preset, task: str, arms: tuple[st
 
 def main(argv=None) -> None:
     args = parse_args(argv)
-    preset = PRESETS[args.preset]
+    preset = override(PRESETS[args.preset], args.set)
     preset.validate()
     if args.steps is not None and args.steps < 1:
         raise SystemExit(f"--steps {args.steps}: must be >= 1")

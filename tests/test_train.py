@@ -242,3 +242,27 @@ def test_development_split_never_overlaps_training_or_evaluation():
         assert not set(s["dev"]) & set(s["train"]) and not set(s["dev"]) & set(s["eval"])
         assert not set(s["train"]) & set(s["eval"]) and s["eval"] == list(range(50, 100))
     assert train.split_episodes("put_shelf")["dev"][:10] == list(range(40, 50))
+
+
+def test_group_norm_backbones_build_train_and_stay_frozen_in_the_afm_family(trained, tmp_path):
+    """--set backbone_norm=group: every ResNet-18 normalises with GroupNorm, the baseline's GroupNorm weights
+    train, and the AFM family keeps its current encoders (GroupNorm included) exactly the baseline's."""
+    data, _, _ = trained
+    gn = train.override(SMOKE, ["backbone_norm=group"])
+    assert gn.backbone_norm == "group" and train.deviations(gn)["backbone_norm"] == ("frozen_bn", "group")
+    base = train.train("act", TASK, gn, data, str(tmp_path), episodes=EPISODES, log=lambda *_: None)
+    ckpt = train.load_checkpoint(base, "act", TASK, "smoke")
+    model = train.policy_from_checkpoint(ckpt)
+    norms = [m for m in model.current_cams.modules() if isinstance(m, torch.nn.GroupNorm)]
+    assert len(norms) == 20 and not any(isinstance(m, act.FrozenBatchNorm2d) for m in model.modules())
+    torch.manual_seed(0)
+    init = act.ACTPolicy(train.act_config(gn, TASK), "act")
+    assert not torch.equal(ckpt["model"]["current_cams.cam_high.backbone.bn1.weight"],
+                           init.state_dict()["current_cams.cam_high.backbone.bn1.weight"])   # GroupNorm's affine trained
+    final = train.train("ifm", TASK, gn, data, str(tmp_path), episodes=EPISODES, log=lambda *_: None)
+    after = torch.load(final, weights_only=False)["model"]
+    for k, v in ckpt["model"].items():
+        if k.startswith(("current_cams.", "current_tacs.")):
+            assert torch.equal(v, after[k]), k
+    with pytest.raises(ValueError, match="--set"):
+        train.override(SMOKE, ["no_such_field=1"])

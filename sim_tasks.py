@@ -1637,7 +1637,7 @@ def remove_stale_temp_files(out_dir: str, task: str, log=print) -> None:
 
 
 def recorder_lock(out_dir: str, task: str):
-    """An exclusive lock on data/<task>/.record.lock for one recorder at a time (released when closed)."""
+    """An exclusive lock on data/<task>/.record.lock for one recorder at a time (the open file; closing it releases)."""
     import fcntl
     folder = os.path.join(out_dir, task)
     os.makedirs(folder, exist_ok=True)
@@ -1652,9 +1652,13 @@ def recorder_lock(out_dir: str, task: str):
 
 def record(task: str, episodes: list[int], out_dir: str, sim: SimConfig, workers: int = 2) -> dict:
     """Record (or resume) demos of one task with a process pool; shows the running expert success rate."""
+    with recorder_lock(out_dir, task):
+        return _record(task, episodes, out_dir, sim, workers)
+
+
+def _record(task: str, episodes: list[int], out_dir: str, sim: SimConfig, workers: int) -> dict:
     import multiprocessing as mp
     from tqdm import tqdm
-    lock = recorder_lock(out_dir, task)
     manifest = read_manifest(out_dir, task, sim)
     remove_stale_temp_files(out_dir, task)
     todo = [e for e in episodes if not is_finished(out_dir, task, manifest["episodes"].get(str(e)))]
@@ -1684,7 +1688,6 @@ def record(task: str, episodes: list[int], out_dir: str, sim: SimConfig, workers
         if pool:
             pool.close()
             pool.join()
-        lock.close()
     return stats
 
 

@@ -223,6 +223,9 @@ def test_stale_temp_files_are_removed_and_a_rehashed_truncated_file_is_re_record
     assert again["recorded"] == 1 and not os.path.exists(stale)
     assert "removed 1 temp file" in capsys.readouterr().out
     assert st.is_finished(out, "lift_bottle", st.read_manifest(out, "lift_bottle", st.SimConfig())["episodes"]["0"])
+    with st.recorder_lock(out, "lift_bottle"):                        # a second recorder on the same task waits its turn
+        with pytest.raises(ValueError, match="another recorder"):
+            st.record("lift_bottle", [1], out, st.SimConfig(), workers=1)
 
 
 def test_bad_command_lines_get_one_line_errors(capsys):

@@ -877,7 +877,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         tasks = parse_tasks(args.task or "put_shelf")
         for task in tasks:
             sim_tasks.get_task(task)   # tasks the simulator does not build yet are refused before any work
-        dwell = max(round(sim_tasks.get_task(t).dwell_s * sim_tasks.SimConfig().control_hz) for t in tasks)
+        dwell = max(sim_tasks.get_task(t).dwell_calls(sim_tasks.SimConfig().control_hz) for t in tasks)
         if args.max_calls is not None and args.max_calls < dwell:
             raise ValueError(f"--max-calls {args.max_calls}: a success must persist {dwell} calls, so no rollout "
                              f"could succeed; use at least {dwell}")

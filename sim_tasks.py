@@ -188,6 +188,13 @@ class Task:
     def build(self, env: "Env", rng: np.random.Generator) -> dict:
         raise NotImplementedError
 
+    def dwell_calls(self, control_hz: int) -> int:
+        """Consecutive calls the predicate must hold: dwell_s at the control rate (10 at 10 Hz).
+
+        A success is a state that persists, not one instant of a passing motion.
+        """
+        return max(1, round(self.dwell_s * control_hz))
+
     def predicate(self, env: "Env") -> bool:
         """The success condition at this instant; an episode succeeds once it has held dwell_calls calls."""
         raise NotImplementedError
@@ -317,11 +324,8 @@ class Env:
 
     @property
     def dwell_calls(self) -> int:
-        """Consecutive calls the predicate must hold: the task's dwell_s at the control rate (10 at 10 Hz).
-
-        A success is a state that persists, not one instant of a passing motion.
-        """
-        return max(1, round(self.task.dwell_s * self.sim.control_hz))
+        """Consecutive calls the predicate must hold in this episode (Task.dwell_calls at the control rate)."""
+        return self.task.dwell_calls(self.sim.control_hz)
 
     def success(self) -> bool:
         """Success: the predicate has held for dwell_calls consecutive calls (recorder and evaluation alike)."""

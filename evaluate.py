@@ -85,6 +85,7 @@ class EvalConfig:
     runs: str = "runs"
     results: str = "results"
     workers: int = 2                  # rollout processes (one torch thread each)
+    envs: int = 8                     # episodes per worker stepped in lockstep, one batched forward per call
     max_calls: int | None = None      # cap on policy calls per rollout; None = the task's horizon (the protocol).
                                       # A cap is a deviation: it is recorded in every line and table footer
     gif: str | None = None            # write the first rollout (first condition, first episode) as a GIF
@@ -585,12 +586,31 @@ def future_inputs(condition: str, reference: EncodedReference | None, p: int) ->
     return {}                                         # baseline: no future; Zero-Train: its own literal zeros
 
 
+def batch_futures(futures: list[dict]) -> dict:
+    """Per-episode `future_inputs` -> one batch: future_streams concatenated row-wise; forced_zero is shared."""
+    if not futures[0] or "forced_zero" in futures[0]:
+        return futures[0]
+    streams = [f["future_streams"] for f in futures]
+    return {"future_streams": {k: torch.cat([s[k] for s in streams]) for k in streams[0]}}
+
+
+MIN_ROWS = 2   # see policy_chunks
+
+
 @torch.no_grad()
-def policy_chunk(policy: act.ACTPolicy, obs: dict, stats: dict, future: dict) -> torch.Tensor:
-    """One policy call on one observation with training's preprocessing. -> (chunk, 8) normalised."""
-    qpos, images = train.preprocess(obs["qpos"][None], {n: obs["images"][n][None] for n in policy.cfg.streams},
-                                    stats)
-    return policy(qpos, images, **future)["a_hat"][0]
+def policy_chunks(policy: act.ACTPolicy, obs: list[dict], stats: dict, futures: list[dict]) -> torch.Tensor:
+    """One batched policy call on E observations with training's preprocessing. -> (E, chunk, 8) normalised.
+
+    A lone row is sent twice: at batch size 1 PyTorch takes its non-oneDNN
+    convolution for most ResNet layers, whose last bits differ, while from 2
+    rows on every row's output is bitwise the same for any batch (checked by
+    tests/test_evaluate.py), so a rollout does not depend on its batch-mates.
+    """
+    rows = obs + obs[:1] * (MIN_ROWS - len(obs))
+    futures = futures + futures[:1] * (MIN_ROWS - len(futures))
+    qpos, images = train.preprocess(np.stack([o["qpos"] for o in rows]),
+                                    {n: np.stack([o["images"][n] for o in rows]) for n in policy.cfg.streams}, stats)
+    return policy(qpos, images, **batch_futures(futures))["a_hat"][:len(obs)]
 
 
 @dataclass
@@ -601,29 +621,49 @@ class Trace:
     frames: list[dict[str, np.ndarray]]        # observed images per call (+ the last), when captured
 
 
-def rollout(env: sim_tasks.Env, policy: act.ACTPolicy, stats: dict, condition: str, seed: int, horizon: int,
-            reference: EncodedReference | None = None, capture: bool = False) -> Trace:
-    """Reset to `seed`, then one policy call per control step until success (early stop) or `horizon`.
+def rollouts(envs: Sequence[sim_tasks.Env], policy: act.ACTPolicy, stats: dict, condition: str,
+             seeds: Sequence[int], horizon: int, references: Sequence[EncodedReference | None] | None = None,
+             capture: Sequence[bool] | None = None) -> list[Trace]:
+    """Reset env i to seeds[i], then step all in lockstep, one batched policy call per control step, each
+    episode until its success (early stop) or `horizon`; finished episodes drop out of the batch.
 
     Every call predicts a chunk; the action executed is the temporal ensemble
-    of all chunks covering this call (weight exp(-0.01 * age), Sec. III-C),
-    mapped back to joint targets with the checkpoint's training statistics.
+    of all chunks covering this call (weight exp(-0.01 * age), Sec. III-C; one
+    aggregator per episode), mapped back to joint targets with the checkpoint's
+    training statistics.
     """
-    if tuple(env.cameras) != tuple(policy.cfg.cameras):
-        raise ValueError(f"camera contract: the policy reads {policy.cfg.cameras}, {env.task.name} gives {env.cameras}")
-    aggregate = act.ChunkAggregator.from_config(policy.cfg)
-    obs = env.reset(seed)
-    actions, frames = [], []
-    while not env.success() and env.calls < horizon:                 # the recorder's loop condition
-        if capture:
-            frames.append(obs["images"])
-        chunk = policy_chunk(policy, obs, stats, future_inputs(condition, reference, env.calls))
-        a = aggregate(chunk).numpy() * stats["action_std"] + stats["action_mean"]   # undo training's normalisation
-        actions.append(a.astype(np.float32))
-        obs = env.step(a)
-    if capture:
-        frames.append(obs["images"])
-    return Trace(env.success(), env.calls, np.array(actions, np.float32).reshape(-1, 8), frames)
+    for env in envs:
+        if tuple(env.cameras) != tuple(policy.cfg.cameras):
+            raise ValueError(f"camera contract: the policy reads {policy.cfg.cameras}, {env.task.name} gives "
+                             f"{env.cameras}")
+    references = references or [None] * len(envs)
+    capture = capture or [False] * len(envs)
+    aggregators = [act.ChunkAggregator.from_config(policy.cfg) for _ in envs]
+    obs = [env.reset(seed) for env, seed in zip(envs, seeds)]
+    actions: list[list[np.ndarray]] = [[] for _ in envs]
+    frames: list[list[dict]] = [[] for _ in envs]
+    running = list(range(len(envs)))
+    while running := [i for i in running if not envs[i].success() and envs[i].calls < horizon]:  # the recorder's
+        for i in running:                                                                          # loop condition
+            if capture[i]:
+                frames[i].append(obs[i]["images"])
+        chunks = policy_chunks(policy, [obs[i] for i in running], stats,
+                               [future_inputs(condition, references[i], envs[i].calls) for i in running])
+        for i, chunk in zip(running, chunks):
+            a = aggregators[i](chunk).numpy() * stats["action_std"] + stats["action_mean"]  # undo the normalisation
+            actions[i].append(a.astype(np.float32))
+            obs[i] = envs[i].step(a)
+    for i in range(len(envs)):
+        if capture[i]:
+            frames[i].append(obs[i]["images"])
+    return [Trace(env.success(), env.calls, np.array(a, np.float32).reshape(-1, 8), f)
+            for env, a, f in zip(envs, actions, frames)]
+
+
+def rollout(env: sim_tasks.Env, policy: act.ACTPolicy, stats: dict, condition: str, seed: int, horizon: int,
+            reference: EncodedReference | None = None, capture: bool = False) -> Trace:
+    """One episode: `rollouts` with a batch of one (the same actions as inside any batch)."""
+    return rollouts([env], policy, stats, condition, [seed], horizon, [reference], [capture])[0]
 
 
 def gif_frame(images: dict[str, np.ndarray], cameras: Sequence[str], scale: int) -> Image.Image:
@@ -698,7 +738,9 @@ _WORKER: dict = {"envs": {}, "policy": None}
 
 
 def init_worker() -> None:
-    torch.set_num_threads(1)     # one core per worker: rollouts run side by side, not threads inside one
+    # One thread per worker: rollouts run side by side (use --workers = cores), and a result does not depend
+    # on --workers (the thread count changes the last bits of oneDNN/MKL kernels; the batch size does not).
+    torch.set_num_threads(1)
 
 
 def file_sha12(path: str) -> str:
@@ -722,26 +764,50 @@ def worker_policy(path: str, sha: str) -> tuple[act.ACTPolicy, dict]:
     return policy, stats
 
 
-def run_job(job: Job) -> tuple[Job, RolloutResult]:
-    """One rollout in a worker: same evaluator, preprocessing, statistics, aggregation, horizon for all."""
-    policy, stats = worker_policy(job.checkpoint, job.checkpoint_sha)
-    env = _WORKER["envs"].get(job.task)
-    if env is None:
-        env = _WORKER["envs"][job.task] = sim_tasks.make_env(job.task, sim_tasks.SimConfig.from_dict(job.sim))
+def worker_envs(task: str, sim: dict, count: int) -> list[sim_tasks.Env]:
+    """`count` simulators of `task`, kept by the worker for its next group."""
+    envs = _WORKER["envs"].setdefault(task, [])
+    envs += [sim_tasks.make_env(task, sim_tasks.SimConfig.from_dict(sim)) for _ in range(count - len(envs))]
+    return envs[:count]
+
+
+def run_group(jobs: tuple[Job, ...]) -> list[tuple[Job, RolloutResult]]:
+    """Rollouts of one (task, condition, checkpoint) in a worker, stepped in lockstep: same evaluator,
+    preprocessing, statistics, aggregation and horizon for all. Each line's `seconds` is its share of the
+    group's wall time (in proportion to its policy calls), so the lines add up to the time spent."""
+    first = jobs[0]
+    policy, stats = worker_policy(first.checkpoint, first.checkpoint_sha)
+    envs = worker_envs(first.task, first.sim, len(jobs))
     t0 = time.perf_counter()
-    reference = None
-    if job.condition in ORACLE_CONDITIONS:   # the verified demo of this episode's own reset (Sec. IV-A)
-        ocfg = oracle.OracleConfig(n_future=policy.afm_cfg.n_future, frame_every=env.sim.frame_every)
-        reference = EncodedReference.encode(policy, oracle.load_reference(job.data_dir, job.task, job.episode,
-                                                                          job.seed, ocfg, policy.cfg.cameras))
-    trace = rollout(env, policy, stats, job.condition, job.seed, job.horizon, reference, capture=bool(job.gif))
+    references = [None] * len(jobs)
+    if first.condition in ORACLE_CONDITIONS:   # the verified demo of each episode's own reset (Sec. IV-A)
+        ocfg = oracle.OracleConfig(n_future=policy.afm_cfg.n_future, frame_every=envs[0].sim.frame_every)
+        references = [EncodedReference.encode(policy, oracle.load_reference(j.data_dir, j.task, j.episode, j.seed,
+                                                                            ocfg, policy.cfg.cameras)) for j in jobs]
+    traces = rollouts(envs, policy, stats, first.condition, [j.seed for j in jobs], first.horizon, references,
+                      [bool(j.gif) for j in jobs])
     seconds = time.perf_counter() - t0
-    if job.gif:
-        write_gif(job.gif, trace.frames, env.cameras, env.sim.control_hz, job.gif_scale)
-    return job, RolloutResult(episode=job.episode, seed=job.seed, success=trace.success, steps=trace.steps,
-                              seconds=round(seconds, 3), checkpoint=job.checkpoint_sha,
-                              predicate_version=env.task.predicate_version, condition=job.condition,
-                              mapping=job.mapping, horizon=job.horizon)
+    calls = sum(t.steps for t in traces)
+    out = []
+    for job, env, trace in zip(jobs, envs, traces):
+        if job.gif:
+            write_gif(job.gif, trace.frames, env.cameras, env.sim.control_hz, job.gif_scale)
+        out.append((job, RolloutResult(episode=job.episode, seed=job.seed, success=trace.success, steps=trace.steps,
+                                       seconds=round(seconds * trace.steps / max(1, calls), 3),
+                                       checkpoint=job.checkpoint_sha, predicate_version=env.task.predicate_version,
+                                       condition=job.condition, mapping=job.mapping, horizon=job.horizon)))
+    return out
+
+
+def group_jobs(jobs: list[Job], envs: int, workers: int) -> list[tuple[Job, ...]]:
+    """Consecutive jobs of one (task, condition, checkpoint) in groups of at most `envs`, smaller when that
+    keeps every worker busy. Rows do not interact (see policy_chunks), so the grouping changes no result."""
+    groups: list[tuple[Job, ...]] = []
+    for key in dict.fromkeys((j.task, j.condition, j.checkpoint) for j in jobs):
+        mine = [j for j in jobs if (j.task, j.condition, j.checkpoint) == key]
+        size = max(1, min(envs, math.ceil(len(mine) / workers)))
+        groups += [tuple(mine[i:i + size]) for i in range(0, len(mine), size)]
+    return groups
 
 
 # ---------------------------------------------------------------------------
@@ -774,23 +840,25 @@ def plan_task(task: str, conditions: Sequence[str], episodes: Sequence[int], cfg
 
 
 def run_jobs(jobs: list[Job], cfg: EvalConfig) -> list[tuple[Job, RolloutResult]]:
-    """Rollouts in `cfg.workers` spawned processes; the parent appends each finished one (single writer),
-    so an interruption loses at most the rollouts in flight."""
+    """Rollouts in `cfg.workers` spawned processes, `cfg.envs` in lockstep in each; the parent appends each
+    finished group's lines (single writer), so an interruption loses at most the groups in flight."""
     done: list[tuple[Job, RolloutResult]] = []
     if not jobs:
         return done
     score: dict[str, list[int]] = {}
     bar = tqdm(total=len(jobs), desc="rollouts", unit="rollout", dynamic_ncols=True)
-    with mp.get_context("spawn").Pool(min(cfg.workers, len(jobs)), initializer=init_worker) as pool:
-        for job, result in pool.imap_unordered(run_job, jobs):
-            if job.record:
-                append_result(results_path(cfg.results, job.task, job.condition), result)
-            done.append((job, result))
-            k, n = score.setdefault(job.condition, [0, 0])
-            score[job.condition] = [k + result.success, n + 1]
+    groups = group_jobs(jobs, cfg.envs, cfg.workers)
+    with mp.get_context("spawn").Pool(min(cfg.workers, len(groups)), initializer=init_worker) as pool:
+        for group in pool.imap_unordered(run_group, groups):
+            for job, result in group:
+                if job.record:
+                    append_result(results_path(cfg.results, job.task, job.condition), result)
+                done.append((job, result))
+                k, n = score.setdefault(job.condition, [0, 0])
+                score[job.condition] = [k + result.success, n + 1]
             rates = " ".join(f"{c} {k}/{n}" for c, (k, n) in score.items())
             bar.set_postfix_str(f"success {rates}; {result.seconds:.1f} s/rollout")
-            bar.update()
+            bar.update(len(group))
     bar.close()
     return done
 
@@ -825,6 +893,34 @@ def evaluate(tasks: Sequence[str], conditions: Sequence[str], episodes: Sequence
     return [r for j, r in ran if j.record]
 
 
+def bench(tasks: Sequence[str], conditions: Sequence[str], episodes: Sequence[int], cfg: EvalConfig,
+          log=print) -> list[dict]:
+    """Rollout speed of each condition with 1 and `cfg.workers` workers, one episode per worker and `cfg.envs`
+    in lockstep: the real `evaluate` into a temporary results folder (worker start-up included). -> rows."""
+    rows = []
+    settings = dict.fromkeys([(1, 1), (1, cfg.envs), (cfg.workers, 1), (cfg.workers, cfg.envs)])
+    for condition in conditions:
+        for workers, envs in settings:
+            with tempfile.TemporaryDirectory(prefix="bench_") as results:
+                t0 = time.perf_counter()
+                ran = evaluate(tasks, [condition], episodes,
+                               dataclasses.replace(cfg, results=results, workers=workers, envs=envs, gif=None),
+                               log=lambda *_: None)
+                wall = time.perf_counter() - t0
+            calls = sum(r.steps for r in ran)
+            rows.append({"condition": condition, "workers": workers, "envs": envs, "rollouts": len(ran),
+                         "success": sum(r.success for r in ran), "calls": calls, "seconds": wall,
+                         "calls_per_s": calls / wall, "rollouts_per_hour": 3600 * len(ran) / wall})
+    log(f"evaluate.py --bench: preset {cfg.preset}, tasks {','.join(tasks)}, episodes {compact(episodes)}"
+        + (f", --max-calls {cfg.max_calls}" if cfg.max_calls else ""))
+    log(f"{'condition':<13}{'workers':>8}{'envs':>6}{'rollouts':>10}{'success':>9}{'calls':>7}{'seconds':>9}"
+        f"{'calls/s':>9}{'rollouts/h':>12}")
+    for r in rows:
+        log(f"{r['condition']:<13}{r['workers']:>8}{r['envs']:>6}{r['rollouts']:>10}{r['success']:>9}{r['calls']:>7}"
+            f"{r['seconds']:>9.1f}{r['calls_per_s']:>9.1f}{r['rollouts_per_hour']:>12.0f}")
+    return rows
+
+
 def parse_tasks(text: str) -> list[str]:
     tasks = list(TASK_NAMES) if text == "all" else [t.strip() for t in text.split(",")]
     unknown = [t for t in tasks if t not in TASK_NAMES]
@@ -857,11 +953,17 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--results", default=EvalConfig.results, help="folder of <task>/<condition>.jsonl files")
     parser.add_argument("--workers", type=int, default=max(1, min(2, os.cpu_count() or 1)),
                         help="rollout processes")
+    parser.add_argument("--envs", type=int, default=EvalConfig.envs,
+                        help="episodes per worker stepped in lockstep (one batched forward per call; same results)")
     parser.add_argument("--max-calls", type=int, default=None,
                         help="cap policy calls per rollout below the task's horizon (a recorded deviation)")
     parser.add_argument("--gif", default=None, help="also write the first rollout as an animated GIF here")
     parser.add_argument("--fig2", default=None,
                         help="write Fig. 2 (the reference strip of the first selected episode's demo) here and stop")
+    parser.add_argument("--bench", action="store_true",
+                        help="print policy calls/s and rollouts/hour per condition with 1 and --workers workers, "
+                             "1 and --envs episodes each, on --episodes (default the first 8 of --split); "
+                             "nothing is recorded")
     parser.add_argument("--tables-only", action="store_true",
                         help="regenerate Table 1, Table 2 and Fig. 3 from existing JSONL without rollouts")
     args = parser.parse_args(argv)
@@ -871,7 +973,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             print(open(os.path.join(args.results, "table1.md")).read())
             print("wrote " + ", ".join(paths))
             return 0
-        for flag, value in (("--workers", args.workers), ("--max-calls", args.max_calls)):
+        for flag, value in (("--workers", args.workers), ("--envs", args.envs), ("--max-calls", args.max_calls)):
             if value is not None and value < 1:
                 raise ValueError(f"{flag} {value}: must be at least 1")
         tasks = parse_tasks(args.task or "put_shelf")
@@ -888,8 +990,12 @@ def main(argv: Sequence[str] | None = None) -> int:
             print(f"wrote {args.fig2} ({tasks[0]}, episode {episode})")
             return 0
         results = args.results if args.split == "eval" else os.path.join(args.results, args.split)
-        cfg = EvalConfig(args.preset, args.data, args.runs, results, args.workers, args.max_calls, args.gif)
+        cfg = EvalConfig(args.preset, args.data, args.runs, results, args.workers, args.envs, args.max_calls, args.gif)
         episodes = sim_tasks.parse_episodes(args.episodes) if args.episodes else None
+        if args.bench:
+            bench(tasks, parse_conditions(args.conditions),
+                  episodes or list(train.split_episodes(tasks[0])[args.split])[:8], cfg)
+            return 0
         evaluate(tasks, parse_conditions(args.conditions), episodes, cfg, split=args.split)
         print(open(os.path.join(results, "table1.md")).read())
     except (ValueError, FileNotFoundError) as err:

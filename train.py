@@ -29,6 +29,7 @@ import json
 import math
 import os
 import sys
+import tempfile
 import time
 from dataclasses import dataclass, field
 
@@ -80,6 +81,8 @@ class Preset:
     latent: int = 32
     kl_weight: float = 10.0
     backbone_norm: str = "frozen_bn"  # ACT's FrozenBatchNorm2d in every ResNet-18; "group" = GroupNorm (act.BACKBONE_NORMS)
+    augment_shift: int = 0           # baseline training only: random shift of each camera image by up to this many
+                                     # pixels (DrQ: replicate-pad, random crop back); 0 = off, as the paper
     # oracle (Sec. III-A): at most N future frames per stream
     n_future: int = 100
     future_chunk: int = 8           # future frames encoded per pass: memory only, same outputs
@@ -108,6 +111,9 @@ class Preset:
     def validate(self) -> None:
         if self.hidden % self.heads:
             raise ValueError(f"preset {self.name}: hidden={self.hidden} is not divisible by heads={self.heads}")
+        if self.augment_shift < 0 or 2 * self.augment_shift >= min(self.image_size):
+            raise ValueError(f"preset {self.name}: augment_shift={self.augment_shift} must be >= 0 and less than "
+                             f"half the image size {self.image_size}")
         if self.effective_batch % self.micro_batch:
             raise ValueError(f"preset {self.name}: effective_batch={self.effective_batch} is not a multiple "
                              f"of micro_batch={self.micro_batch}")
@@ -144,6 +150,11 @@ WHY = {  # printed beside each deviation when a run starts
     "lr": "4x fewer steps than the paper",
     "gate_lr": "4x fewer steps: lets the gates travel as far as in the paper's 2000 steps",
     "backbone_norm": "from random weights frozen batch norm normalises nothing; GroupNorm does (Diffusion Policy)",
+    "augment_shift": "from-scratch encoders on 40-50 demos overfit; random shift is DrQ's and Diffusion Policy's "
+                     "remedy (training only; cameras, not tactile pads; off in the AFM family, whose current "
+                     "encoders are frozen and cached)",
+    "dec_layers": "the public ACT code reads the first decoder layer's output, so its baseline computes one; "
+                  "far cheaper on CPU",
     "diag_every": "shorter run",
     "ckpt_every": "shorter run, resumable more often",
 }
@@ -258,6 +269,23 @@ def step_items(demos: list[Demo], seed: int, step: int, count: int) -> list[tupl
     return [(int(i), int(f - starts[i])) for i, f in zip(demo_idx, flat)]
 
 
+def shift_offsets(seed: int, step: int, count: int, cameras: tuple[str, ...], pad: int) -> dict[str, np.ndarray]:
+    """Random-shift crop corners of step `step`'s `count` samples: camera -> (count, 2) (y, x) in [0, 2 pad].
+
+    Keyed by (seed, step) alone, like `step_items`, so resumed and multi-process
+    runs crop exactly as an uninterrupted single-process run does.
+    """
+    rng = np.random.default_rng([seed, step, 1])     # [seed, step] is step_items' stream
+    return {n: rng.integers(0, 2 * pad + 1, size=(count, 2)) for n in cameras}
+
+
+def random_shift(images: torch.Tensor, corners: np.ndarray, pad: int) -> torch.Tensor:
+    """DrQ's random shift: (B, 3, H, W) replicate-padded by `pad`, cropped back to (H, W) at each sample's corner."""
+    H, W = images.shape[-2:]
+    padded = torch.nn.functional.pad(images, (pad, pad, pad, pad), mode="replicate")    # (B, 3, H+2p, W+2p)
+    return torch.stack([padded[b, :, y:y + H, x:x + W] for b, (y, x) in enumerate(corners.tolist())])
+
+
 def image_tensor(x: np.ndarray) -> torch.Tensor:
     """(..., H, W, 3) uint8 -> (..., 3, H, W) float32 in [0, 1]."""
     return torch.from_numpy(np.ascontiguousarray(x)).movedim(-1, -3).float().div_(255.0)
@@ -272,7 +300,8 @@ def preprocess(qpos: np.ndarray, images: dict[str, np.ndarray], stats: dict) -> 
 
 def make_batch(demos: list[Demo], items: list[tuple[int, int]], streams: tuple[str, ...], stats: dict,
                chunk: int, ocfg: oracle.OracleConfig | None, encoded: list[dict] | None = None,
-               current: tuple[list[torch.Tensor], tuple] | None = None) -> dict:
+               current: tuple[list[torch.Tensor], tuple] | None = None,
+               shift: tuple[dict[str, np.ndarray], int] | None = None) -> dict:
     """Current observation at frame t, the chunk of policy-call actions from call 2t, and (AFM/IFM) the oracle.
 
     Actions past the demo's last call are padding (is_pad True): masked out of
@@ -281,7 +310,9 @@ def make_batch(demos: list[Demo], items: list[tuple[int, int]], streams: tuple[s
     encoders, see `encode_demos`) the future comes as gathered features
     ('future_streams') instead of images; with `current` (the AFM family's
     frozen current encoders, see `encode_current_demos`) the current
-    observation's tokens ('current') replace its images.
+    observation's tokens ('current') replace its images. With `shift`
+    (corners from `shift_offsets`, pad) the named camera images are randomly
+    shifted: training augmentation only; evaluation calls `preprocess` alone.
     """
     actions, is_pad, windows = [], [], []
     for i, t in items:
@@ -295,6 +326,9 @@ def make_batch(demos: list[Demo], items: list[tuple[int, int]], streams: tuple[s
     qpos, images = preprocess(np.stack([demos[i].qpos[t] for i, t in items]),
                               {n: np.stack([demos[i].images[n][t] for i, t in items])
                                for n in (streams if current is None else ())}, stats)
+    if shift is not None:
+        corners, pad = shift
+        images |= {n: random_shift(images[n], c, pad) for n, c in corners.items()}
     batch = {"qpos": qpos, "images": images,
              "actions": torch.from_numpy(np.stack(actions)).float(),
              "is_pad": torch.from_numpy(np.stack(is_pad))}
@@ -331,8 +365,8 @@ def encode_current_demos(model: act.ACTPolicy, demos: list[Demo]) -> tuple[list[
     """M_current once over every training frame, for the AFM family: per demo (T, M, D), and the camera grids.
 
     Exact: the current encoders are frozen there (frozen batch norm, no dropout),
-    so a frame maps to the same tokens at every step. Only while no augmentation
-    touches the current images; an augmented view would need its own tokens.
+    so a frame maps to the same tokens at every step. Exact because the AFM
+    family trains without augmentation (`augment_shift` is the baseline's only).
     """
     dev = next(model.parameters()).device
     out = [model.encode_current({n: image_tensor(d.images[n]).to(dev) for n in model.cfg.streams}) for d in demos]
@@ -543,6 +577,7 @@ def train(arm: str, task: str, preset: Preset, data_dir: str, runs: str, seed: i
     streams = model.cfg.streams
     encoded = encode_demos(model, demos) if ocfg is not None and not preset.train_future_encoders else None
     current = encode_current_demos(model, demos) if arm != "act" else None
+    augment = arm == "act" and preset.augment_shift > 0     # the AFM family's current encoders are frozen, cached
     log_path = os.path.join(out_dir, "log.jsonl")
     if dd.main:
         trim_log(log_path, start)
@@ -552,12 +587,16 @@ def train(arm: str, task: str, preset: Preset, data_dir: str, runs: str, seed: i
     for step in range(start, steps):
         torch.manual_seed(int(np.random.SeedSequence([seed, step, dd.rank]).generate_state(1)[0]))  # dropout/CVAE noise keyed by step: exact resume
         items = step_items(demos, seed, step, micro * accum * dd.world)
-        mine = items[dd.rank * micro * accum:(dd.rank + 1) * micro * accum]
+        mine = slice(dd.rank * micro * accum, (dd.rank + 1) * micro * accum)
+        corners = (shift_offsets(seed, step, len(items), model.cfg.cameras, preset.augment_shift)
+                   if augment else {})
         optimizer.zero_grad(set_to_none=True)
         total = 0.0
         for k in range(accum):
-            batch = to_device(make_batch(demos, mine[k * micro:(k + 1) * micro], streams, norm,
-                                         preset.chunk, ocfg, encoded, current), dd.device)
+            part = slice(mine.start + k * micro, mine.start + (k + 1) * micro)
+            shift = ({n: c[part] for n, c in corners.items()}, preset.augment_shift) if augment else None
+            batch = to_device(make_batch(demos, items[part], streams, norm,
+                                         preset.chunk, ocfg, encoded, current, shift), dd.device)
             sync = k == accum - 1
             with (net.no_sync() if dd.world > 1 and not sync else contextlib.nullcontext()):
                 out = net(batch["qpos"], batch["images"], batch["actions"], batch["is_pad"], batch.get("future"),
@@ -634,11 +673,44 @@ def ensure_demos(task: str, preset: Preset, data_dir: str, episodes, workers: in
         sim_tasks.record(task, missing, data_dir, sim_config(preset), workers=workers)
 
 
+BENCH_WARMUP = 3   # first steps of a benchmark excluded (allocator, oneDNN primitive creation)
+
+
+def bench(preset: Preset, task: str, arms: tuple[str, ...], steps: int, log=print) -> dict[str, dict]:
+    """Training speed of each arm at `preset`: the real loop of `train` on 2 demos recorded into a temporary
+    folder, timed from step BENCH_WARMUP to `steps`. -> arm -> {'sec_per_step', 'samples_per_s', 'batch'}."""
+    if steps <= BENCH_WARMUP:
+        raise ValueError(f"--steps {steps}: a benchmark times the steps after the first {BENCH_WARMUP}; "
+                         f"use at least {BENCH_WARMUP + 1}")
+    timed = dataclasses.replace(preset, diag_every=1, ckpt_every=steps)
+    out = {}
+    with tempfile.TemporaryDirectory(prefix="bench_") as root:
+        data, runs = os.path.join(root, "data"), os.path.join(root, "runs")
+        sim_tasks.record(task, [0, 1], data, sim_config(preset), workers=1)
+        for arm in ("act",) + tuple(a for a in arms if a != "act"):    # the AFM family starts from a baseline
+            train(arm, task, timed, data, runs, steps=steps, episodes=[0, 1], log=lambda *_: None)
+            with open(os.path.join(run_dir(runs, preset.name, task, arm), "log.jsonl")) as f:
+                at = {r["step"]: r["sec_per_step"] * r["step"] for r in map(json.loads, f)}   # seconds since start
+            sec = (at[steps] - at[BENCH_WARMUP]) / (steps - BENCH_WARMUP)
+            micro, accum = batch_layout(preset, arm, 1)
+            out[arm] = {"sec_per_step": sec, "samples_per_s": micro * accum / sec, "batch": micro * accum}
+    log(f"train.py --bench: preset {preset.name}, task {task}, steps {BENCH_WARMUP + 1}-{steps} timed, "
+        f"{torch.get_num_threads()} torch threads")
+    log(f"{'arm':<12}{'batch':>6}{'s/step':>10}{'samples/s':>12}")
+    for arm in arms:
+        r = out[arm]
+        log(f"{arm:<12}{r['batch']:>6}{r['sec_per_step']:>10.3f}{r['samples_per_s']:>12.1f}")
+    return {a: out[a] for a in arms}
+
+
 def parse_args(argv=None) -> argparse.Namespace:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
                                  formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    ap.add_argument("--arm", required=True, choices=(*ARMS, "all"),
+    ap.add_argument("--arm", choices=(*ARMS, "all"),
                     help="act = UniVTAC-ACT* baseline; afm, ifm, zero-train; all = the four, baseline first")
+    ap.add_argument("--bench", action="store_true",
+                    help="print samples/s of each --arm (default all) at --preset on 2 fresh demos of --task "
+                         "(--steps, default 20; nothing is kept)")
     ap.add_argument("--task", default="put_shelf", choices=(*TASK_NAMES, "all"))
     ap.add_argument("--preset", default="cpu", choices=sorted(PRESETS))
     ap.add_argument("--data", default="data", help="demo folder (data/<task>/episode_<e>.hdf5 + manifest.json)")
@@ -652,7 +724,10 @@ def parse_args(argv=None) -> argparse.Namespace:
     ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
                     help="override a preset field for a recipe trial, e.g. --set backbone_norm=group "
                          "(printed with the deviations, stored in the checkpoint; give such runs their own --runs)")
-    return ap.parse_args(argv)
+    args = ap.parse_args(argv)
+    if args.arm is None and not args.bench:
+        ap.error("--arm is required: act, afm, ifm, zero-train or all (or --bench)")
+    return args
 
 
 def override(preset: Preset, assignments: list[str]) -> Preset:
@@ -706,7 +781,12 @@ def main(argv=None) -> None:
         print(f"preset {preset.name}: deviations from the paper (field: paper -> here):")
         for name, (paper, here) in deviations(preset).items():
             print(f"  {name}: {paper} -> {here}" + (f"  ({WHY[name]})" if name in WHY else ""))
-    arms = ARMS if args.arm == "all" else (args.arm,)
+    arms = ARMS if args.arm in ("all", None) else (args.arm,)
+    if args.bench:
+        if args.task == "all":
+            raise ValueError("--bench --task all: a benchmark times one task; name it, e.g. --task put_shelf")
+        bench(preset, args.task, arms, args.steps or 20)
+        return
     for task in TASK_NAMES if args.task == "all" else (args.task,):
         run_task(args, preset, task, arms)
 

@@ -6,6 +6,7 @@ trains every arm one optimizer step, and is shared by every test here.
 """
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import shutil
@@ -130,7 +131,7 @@ def test_forced_zero_differs_from_oracle_only_through_the_slots(bench):
         obs = env.reset(seed)
 
     def chunk(condition: str, p: int = 3) -> torch.Tensor:
-        return ev.policy_chunk(policy, obs, stats, ev.future_inputs(condition, encoded, p))
+        return ev.policy_chunks(policy, [obs], stats, [ev.future_inputs(condition, encoded, p)])[0]
 
     with torch.no_grad():
         policy.future.slot_gate.zero_()                   # gates closed: the oracle's slots are exactly zero
@@ -157,7 +158,7 @@ def test_frames_encoded_once_equal_the_training_path(bench):
             qpos, images = train.preprocess(obs["qpos"][None], {n: obs["images"][n][None] for n in policy.cfg.streams},
                                             stats)
             direct = policy(qpos, images, future=future)["a_hat"][0]
-        cached = ev.policy_chunk(policy, obs, stats, ev.future_inputs("ifm", encoded, p))
+        cached = ev.policy_chunks(policy, [obs], stats, [ev.future_inputs("ifm", encoded, p)])[0]
         torch.testing.assert_close(cached, direct, rtol=1e-5, atol=1e-5)
 
 
@@ -170,6 +171,58 @@ def test_rollout_is_deterministic_and_early_stop_uses_the_horizon(bench):
     assert a.steps == 4 and not a.success and a.actions.shape == (4, 8)
     np.testing.assert_array_equal(a.actions, b.actions)
     assert not np.array_equal(a.actions, c.actions)     # another reset seed, another scene
+
+
+@pytest.mark.parametrize("condition", list(CONDITIONS))
+def test_batched_rollouts_equal_single_rollouts_bitwise(bench, condition):
+    """Three episodes stepped in lockstep (one batched forward per call; one stops early and drops out)
+    execute exactly the actions of three one-episode rollouts."""
+    _, data, _ = bench
+    policy, stats = load_policy(bench, condition)
+    with torch.no_grad():
+        if condition in ev.ORACLE_CONDITIONS:
+            policy.future.slot_gate.fill_(1.0)                 # the future reaches the actions
+    seed = oracle.load_manifest(data, TASK)["episodes"]["50"]["seed"]
+    refs = ([ev.EncodedReference.encode(policy, reference(bench, policy)[0])] * 3
+            if condition in ev.ORACLE_CONDITIONS else [None] * 3)
+    seeds, horizons = [seed, seed + 1, seed + 2], [4, 2, 4]
+    with sim_tasks.make_env(TASK, SIM) as env:
+        single = [ev.rollout(env, policy, stats, condition, s, h, r) for s, h, r in zip(seeds, horizons, refs)]
+    envs = [sim_tasks.make_env(TASK, SIM) for _ in seeds]
+    try:
+        envs[1].success = lambda: envs[1].calls >= 2            # episode 2 "succeeds" after 2 calls
+        batched = ev.rollouts(envs, policy, stats, condition, seeds, 4, refs)
+    finally:
+        for env in envs:
+            env.close()
+    assert [b.steps for b in batched] == horizons
+    for a, b in zip(single, batched):
+        np.testing.assert_array_equal(a.actions, b.actions)
+
+
+def test_jobs_are_grouped_per_condition_and_spread_over_workers():
+    job = ev.Job("t", "act", 0, 0, "a.pt", "x", "m", 5, "d", {})
+    jobs = [dataclasses.replace(job, episode=e) for e in range(5)] + \
+           [dataclasses.replace(job, condition="ifm", checkpoint="b.pt", episode=e) for e in range(2)]
+    groups = ev.group_jobs(jobs, envs=8, workers=2)
+    assert [[j.episode for j in g] for g in groups] == [[0, 1, 2], [3, 4], [0], [1]]
+    assert all(len({j.condition for j in g}) == 1 for g in groups)
+    assert [len(g) for g in ev.group_jobs(jobs[:5], envs=2, workers=1)] == [2, 2, 1]
+
+
+def test_bench_prints_one_row_per_condition_and_setting(bench, capsys):
+    """evaluate.py --bench at smoke size: rows for 1 and 2 workers x 1 and 2 envs, nothing recorded."""
+    root, data, runs = bench
+    before = sorted(os.listdir(root))
+    assert ev.main(["--bench", "--preset", "smoke", "--data", data, "--runs", runs, "--task", TASK,
+                    "--conditions", "act,oracle", "--episodes", "0,50", "--envs", "2", "--max-calls", "10"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    header = next(i for i, ln in enumerate(lines) if ln.startswith("condition"))
+    rows = [ln.split() for ln in lines[header + 1:]]
+    assert [(r[0], r[1], r[2]) for r in rows] == [(c, w, e) for c in ("act", "oracle")
+                                                  for w, e in (("1", "1"), ("1", "2"), ("2", "1"), ("2", "2"))]
+    assert all(r[3] == "2" and r[5] == "20" and float(r[7]) > 0 for r in rows)   # 2 rollouts x 10 calls each
+    assert sorted(os.listdir(root)) == before
 
 
 def test_camera_contract_refused(bench):

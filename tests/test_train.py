@@ -12,6 +12,8 @@ import pytest
 import torch
 
 import act
+import evaluate as ev
+import sim_tasks
 import train
 from conftest import write_demo_folder
 
@@ -266,3 +268,65 @@ def test_group_norm_backbones_build_train_and_stay_frozen_in_the_afm_family(trai
             assert torch.equal(v, after[k]), k
     with pytest.raises(ValueError, match="--set"):
         train.override(SMOKE, ["no_such_field=1"])
+
+
+def test_random_shift_is_keyed_by_seed_and_step_and_crops_the_padded_image():
+    """DrQ's shift: corners drawn from (seed, step) alone; corner (pad, pad) is the identity, (0, 0) moves the
+    image down-right by pad with the border replicated."""
+    a = train.shift_offsets(0, 7, 6, ("cam_high", "cam_wrist"), pad=3)
+    assert all(np.array_equal(a[n], b) for n, b in train.shift_offsets(0, 7, 6, ("cam_high", "cam_wrist"), 3).items())
+    assert not np.array_equal(a["cam_high"], train.shift_offsets(0, 8, 6, ("cam_high",), 3)["cam_high"])
+    assert not np.array_equal(a["cam_high"], a["cam_wrist"])              # each camera its own crop
+    assert a["cam_high"].shape == (6, 2) and a["cam_high"].min() >= 0 and a["cam_high"].max() <= 6
+    x = torch.arange(2 * 3 * 5 * 5, dtype=torch.float32).reshape(2, 3, 5, 5)
+    y = train.random_shift(x, np.array([[2, 2], [0, 0]]), pad=2)
+    assert torch.equal(y[0], x[0])
+    assert torch.equal(y[1, :, 2:, 2:], x[1, :, :3, :3]) and torch.equal(y[1, :, 0, 0], x[1, :, 0, 0])
+
+
+def test_augmented_baseline_is_deterministic_resumes_exactly_and_evaluates_unshifted(trained, tmp_path, monkeypatch):
+    """augment_shift trains the baseline on shifted camera images (another model than without), twice the same;
+    a run cut at step 2 and resumed ends bitwise equal; a rollout of it never calls the shift."""
+    data, _, plain = trained
+    aug = train.override(SMOKE, ["augment_shift=2"])
+    quiet = dict(episodes=EPISODES, log=lambda *_: None)
+    full = train.train("act", TASK, aug, data, str(tmp_path / "full"), **quiet)
+    real_save = train.atomic_save
+
+    def save_then_die(obj, path):
+        real_save(obj, path)
+        if obj.get("step") == 2 and path.endswith("resume.pt"):
+            raise KeyboardInterrupt
+    monkeypatch.setattr(train, "atomic_save", save_then_die)
+    with pytest.raises(KeyboardInterrupt):
+        train.train("act", TASK, aug, data, str(tmp_path / "cut"), **quiet)
+    monkeypatch.setattr(train, "atomic_save", real_save)
+    resumed = train.train("act", TASK, aug, data, str(tmp_path / "cut"), resume=True, **quiet)
+    a, b = torch.load(full, weights_only=False)["model"], torch.load(resumed, weights_only=False)["model"]
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    c = torch.load(plain, weights_only=False)["model"]
+    assert not all(torch.equal(a[k], c[k]) for k in a)                   # the shift changed what was learned
+
+    def no_shift(*_):
+        raise AssertionError("evaluation must not shift images")
+    monkeypatch.setattr(train, "random_shift", no_shift)
+    ckpt = train.load_checkpoint(full)
+    policy = train.policy_from_checkpoint(ckpt).eval()
+    stats = {k: np.asarray(v, np.float32) for k, v in ckpt["norm"].items()}
+    with sim_tasks.make_env(TASK, train.sim_config(SMOKE)) as env:
+        assert ev.rollout(env, policy, stats, "act", 0, horizon=2).steps == 2
+    with pytest.raises(ValueError, match="augment_shift"):
+        train.override(SMOKE, ["augment_shift=16"]).validate()
+
+
+def test_bench_times_every_arm_on_the_real_loop(capsys):
+    """train.py --bench at smoke size: one row per arm with positive s/step and samples/s = batch / s/step."""
+    rows = train.bench(SMOKE, TASK, train.ARMS, steps=train.BENCH_WARMUP + 1)
+    assert list(rows) == list(train.ARMS)
+    for arm, r in rows.items():
+        assert r["sec_per_step"] > 0 and r["batch"] == (SMOKE.act_batch if arm == "act" else SMOKE.effective_batch)
+        assert r["samples_per_s"] == pytest.approx(r["batch"] / r["sec_per_step"])
+    printed = capsys.readouterr().out.splitlines()
+    assert printed[1].split() == ["arm", "batch", "s/step", "samples/s"] and len(printed) == 2 + len(train.ARMS)
+    with pytest.raises(ValueError, match="--steps"):
+        train.bench(SMOKE, TASK, ("act",), steps=train.BENCH_WARMUP)

@@ -168,6 +168,7 @@ def read_results(path: str) -> dict[int, dict]:
 class Tally:
     """Success counts per (task, condition) and where they came from."""
     counts: dict[tuple[str, str], tuple[int, int]] = field(default_factory=dict)  # -> (successes, rollouts)
+    outcomes: dict[tuple[str, str], dict[int, bool]] = field(default_factory=dict)  # -> episode -> success
     files: list[str] = field(default_factory=list)
     predicates: dict[str, str] = field(default_factory=dict)    # task -> predicate version
     horizons: dict[str, int] = field(default_factory=dict)      # task -> policy-call limit of its rollouts
@@ -234,8 +235,8 @@ def tally(results_dir: str, tasks: Sequence[str] = tuple(TASK_NAMES)) -> Tally:
                     raise ValueError(f"{path}: episode {episode} ran with a horizon of {record['horizon']} policy "
                                      f"calls, other {task} results with {horizon}; rerun it with the same --max-calls")
                 out.checkpoints.add(str(record["checkpoint"]))
-            successes = sum(bool(r["success"]) for r in records.values())
-            out.counts[task, condition] = (successes, len(records))
+            out.outcomes[task, condition] = {e: bool(r["success"]) for e, r in records.items()}
+            out.counts[task, condition] = (sum(out.outcomes[task, condition].values()), len(records))
             out.files.append(path)
     if not out.counts:
         raise FileNotFoundError(f"{results_dir}: no results/<task>/<condition>.jsonl files; run "
@@ -254,11 +255,68 @@ def percent(k: int, n: int, decimals: int) -> str:
     return f"{whole}.{frac:0{decimals}d}%" if decimals else f"{whole}%"
 
 
+Z95 = 1.959963984540054   # two-sided 95 % normal quantile
+
+
+def wilson(k: int, n: int, z: float = Z95) -> tuple[float, float]:
+    """Wilson score interval of a success rate k/n (as fractions): unlike p +- z sqrt(p(1-p)/n) it stays
+    inside [0, 1] and is not empty at 0/50 or 50/50."""
+    p, z2 = k / n, z * z
+    centre = (p + z2 / (2 * n)) / (1 + z2 / n)
+    half = z * math.sqrt(p * (1 - p) / n + z2 / (4 * n * n)) / (1 + z2 / n)
+    return max(0.0, centre - half), min(1.0, centre + half)
+
+
+def interval_text(k: int, n: int) -> str:
+    """'[lo–hi%]': the Wilson 95 % interval in whole percents."""
+    lo, hi = (math.floor(100 * x + 0.5) for x in wilson(k, n))
+    return f"[{lo}–{hi}%]"
+
+
 def cell_text(k: int, n: int, decimals: int | None = None) -> str:
-    """'k/n, p%'; decimals=None prints whole percents when exact (k/50 always is), else one decimal."""
+    """'k/n, p% [lo–hi%]'; decimals=None prints whole percents when exact (k/50 always is), else one decimal.
+    The bracket is the Wilson 95 % interval."""
     if decimals is None:
         decimals = 0 if (100 * k) % n == 0 else 1
-    return f"{k}/{n}, {percent(k, n, decimals)}"
+    return f"{k}/{n}, {percent(k, n, decimals)} {interval_text(k, n)}"
+
+
+def mcnemar_exact(only_a: int, only_b: int) -> float:
+    """Exact two-sided McNemar p-value from the discordant pairs: P(a split at least this uneven) under
+    Binomial(only_a + only_b, 1/2). 1.0 when no episode is discordant."""
+    n, low = only_a + only_b, min(only_a, only_b)
+    return min(1.0, 2 * sum(math.comb(n, i) for i in range(low + 1)) / 2 ** n) if n else 1.0
+
+
+@dataclass(frozen=True)
+class Paired:
+    """Two conditions on the episodes both ran: discordant counts, difference of rates, exact p."""
+    shared: int
+    only_a: int
+    only_b: int
+
+    @property
+    def p(self) -> float:
+        return mcnemar_exact(self.only_a, self.only_b)
+
+    def __add__(self, other: "Paired") -> "Paired":
+        return Paired(self.shared + other.shared, self.only_a + other.only_a, self.only_b + other.only_b)
+
+
+def paired(a: dict[int, bool], b: dict[int, bool]) -> Paired | None:
+    """Paired comparison of two conditions' episode -> success maps (same reset seeds: checked by `tally`)."""
+    shared = sorted(set(a) & set(b))
+    if not shared:
+        return None
+    return Paired(len(shared), sum(a[e] and not b[e] for e in shared), sum(b[e] and not a[e] for e in shared))
+
+
+def paired_text(d: Paired | None) -> str:
+    """'+6.0 pts (5:2, p 0.45)': A minus B in points, episodes only A / only B succeeded, exact McNemar p."""
+    if d is None:
+        return MISSING
+    sign = "+" if d.only_a >= d.only_b else "-"
+    return f"{sign}{percent(abs(d.only_a - d.only_b), d.shared, 1)[:-1]} pts ({d.only_a}:{d.only_b}, p {d.p:.2g})"
 
 
 def rank_marks(rates: Sequence[Fraction | None], second: bool = True) -> list[str]:
@@ -298,9 +356,32 @@ def table1(t: Tally, results_dir: str, cfg: TableConfig = TableConfig()) -> Tabl
     rows = [marked_row(TASK_NAMES[task], [t.counts.get((task, c)) for c in CONDITIONS], None)
             for task in t.tasks]
     average = marked_row("Average", [t.total(c) for c in CONDITIONS], cfg.average_decimals)
-    caption = ("Success per task and condition, measured by this project in pybullet. The highest score in each "
-               "row is bold (ties all bold); the second-highest distinct score is underlined (ties all underlined).")
+    caption = ("Success per task and condition, measured by this project in pybullet, with the Wilson 95 % "
+               "interval in brackets. The highest score in each row is bold (ties all bold); the second-highest "
+               "distinct score is underlined (ties all underlined).")
     return Table(["Task", *CONDITIONS.values()], rows, [average], caption, t.footer(results_dir))
+
+
+# The comparisons the paper draws (Sec. IV-C, V): A vs B.
+PAIRS = (("oracle", "ifm"), ("oracle", "forced-zero"), ("oracle", "act"), ("zero-train", "act"))
+
+
+def pairs_table(t: Tally, results_dir: str, pairs=PAIRS) -> Table:
+    """Paired differences over shared episodes, per task and pooled over tasks, with exact McNemar p."""
+    rows, pooled = [], []
+    for a, b in pairs:
+        per_task = [paired(t.outcomes[task, a], t.outcomes[task, b])
+                    if (task, a) in t.outcomes and (task, b) in t.outcomes else None for task in t.tasks]
+        present = [d for d in per_task if d is not None]
+        total = sum(present[1:], present[0]) if present else None
+        rows.append((f"{CONDITIONS[a]} vs {CONDITIONS[b]}", [(paired_text(d), "") for d in per_task]))
+        pooled.append((paired_text(total), ""))
+    rows = [(label, cells + [p]) for (label, cells), p in zip(rows, pooled)]
+    caption = ("Paired differences, A minus B, in points of success rate over the episodes both ran (same reset "
+               "seeds); in brackets the episodes only A : only B succeeded and the exact two-sided McNemar p. "
+               "Pooled: discordant episodes summed over tasks. Measured by this project in pybullet.")
+    return Table(["A vs B", *(TASK_NAMES[task] for task in t.tasks), "Pooled"], rows, [], caption,
+                 t.footer(results_dir))
 
 
 def table2(t: Tally, results_dir: str, cfg: TableConfig = TableConfig()) -> Table:
@@ -309,9 +390,10 @@ def table2(t: Tally, results_dir: str, cfg: TableConfig = TableConfig()) -> Tabl
     successes = ("Successes", [(f"{p[0]}/{p[1]}" if p else MISSING, "") for p in totals])
     average = marked_row("Average SR", totals, cfg.average_decimals, second=False,
                          text=percent)
+    interval = ("95% interval", [(interval_text(*p) if p else MISSING, "") for p in totals])
     rollouts = sum(p[1] for p in totals if p)
     caption = f"AFM-family average performance across {rollouts} rollouts, measured by this project in pybullet."
-    return Table(["", *FAMILY_SHORT.values()], [successes, average], [], caption, t.footer(results_dir))
+    return Table(["", *FAMILY_SHORT.values()], [successes, average, interval], [], caption, t.footer(results_dir))
 
 
 def to_markdown(table: Table) -> str:
@@ -413,10 +495,12 @@ def write_atomic(path: str, data: bytes) -> None:
 
 def write_tables(results_dir: str, tasks: Sequence[str] = tuple(TASK_NAMES),
                  cfg: TableConfig = TableConfig()) -> list[str]:
-    """Regenerate table1.{md,tex}, table2.{md,tex} and fig3_family.png in results_dir; returns their paths."""
+    """Regenerate table1.{md,tex}, table2.{md,tex}, pairs.{md,tex} and fig3_family.png in results_dir; returns
+    their paths."""
     t = tally(results_dir, tasks)
     outputs = {}
-    for name, table in (("table1", table1(t, results_dir, cfg)), ("table2", table2(t, results_dir, cfg))):
+    for name, table in (("table1", table1(t, results_dir, cfg)), ("table2", table2(t, results_dir, cfg)),
+                        ("pairs", pairs_table(t, results_dir))):
         outputs[f"{name}.md"] = to_markdown(table).encode()
         outputs[f"{name}.tex"] = to_latex(table).encode()
     png = io.BytesIO()

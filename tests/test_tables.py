@@ -61,9 +61,9 @@ def test_missing_cells_never_marked_and_second_can_be_switched_off():
 # ---------------------------------------------------------------------------
 
 def test_percentages_and_rounding():
-    assert cell_text(21, 50) == "21/50, 42%"
-    assert cell_text(0, 50) == "0/50, 0%" and cell_text(50, 50) == "50/50, 100%"
-    assert cell_text(1, 3) == "1/3, 33.3%"                  # not a whole percent -> one decimal
+    assert cell_text(21, 50) == "21/50, 42% [29–56%]"
+    assert cell_text(0, 50) == "0/50, 0% [0–7%]" and cell_text(50, 50) == "50/50, 100% [93–100%]"
+    assert cell_text(1, 3) == "1/3, 33.3% [6–79%]"          # not a whole percent -> one decimal
     assert percent(52, 350, 1) == "14.9%" and percent(70, 350, 1) == "20.0%"
     assert percent(1, 16, 1) == "6.3%"                      # 6.25 rounds half up (float round() gives 6.2)
     assert percent(1, 8, 0) == "13%" and percent(3, 8, 0) == "38%"
@@ -149,20 +149,21 @@ def test_table1_rows_marks_and_average_row(tmp_path):
     assert table.header == ["Task", "UniVTAC-ACT*", "AFM Zero-Train", "IFM", "AFM Forced-Zero", "AFM Oracle"]
     assert [label for label, _ in table.rows] == ["Put Shelf", "Lift Can"]      # the paper's row order
     put_shelf = table.rows[0][1]
-    assert put_shelf == [("1/4, 25%", ""), ("2/4, 50%", "second"), ("3/4, 75%", "best"),
-                         ("2/4, 50%", "second"), ("3/4, 75%", "best")]
+    assert put_shelf == [("1/4, 25% [5–70%]", ""), ("2/4, 50% [15–85%]", "second"), ("3/4, 75% [30–95%]", "best"),
+                         ("2/4, 50% [15–85%]", "second"), ("3/4, 75% [30–95%]", "best")]
     lift_can = table.rows[1][1]
     assert [m for _, m in lift_can] == ["", "second", "second", "second", "best"]
     label, average = table.summary[0]
     assert label == "Average"
-    assert average == [("1/8, 12.5%", ""), ("3/8, 37.5%", ""), ("4/8, 50.0%", "second"),
-                       ("3/8, 37.5%", ""), ("7/8, 87.5%", "best")]            # totals over tasks, re-ranked
+    assert average == [("1/8, 12.5% [2–47%]", ""), ("3/8, 37.5% [14–69%]", ""), ("4/8, 50.0% [22–78%]", "second"),
+                       ("3/8, 37.5% [14–69%]", ""), ("7/8, 87.5% [53–98%]", "best")]   # totals over tasks, re-ranked
 
     md = to_markdown(table)
-    assert "| Put Shelf | 1/4, 25% | <ins>2/4, 50%</ins> | **3/4, 75%** | <ins>2/4, 50%</ins> | **3/4, 75%** |" in md
+    assert "| Put Shelf | 1/4, 25% [5–70%] | <ins>2/4, 50% [15–85%]</ins> | **3/4, 75% [30–95%]** | " \
+           "<ins>2/4, 50% [15–85%]</ins> | **3/4, 75% [30–95%]** |" in md
     tex = to_latex(table)
-    assert "Average & 1/8, 12.5\\% & 3/8, 37.5\\% & \\underline{4/8, 50.0\\%} & " \
-           "3/8, 37.5\\% & \\textbf{7/8, 87.5\\%} \\\\" in tex
+    assert "Average & 1/8, 12.5\\% [2–47\\%] & 3/8, 37.5\\% [14–69\\%] & \\underline{4/8, 50.0\\% [22–78\\%]} & " \
+           "3/8, 37.5\\% [14–69\\%] & \\textbf{7/8, 87.5\\% [53–98\\%]} \\\\" in tex
     assert tex.count("\\midrule") == 2 and "\\toprule" in tex and "\\bottomrule" in tex
 
 
@@ -171,7 +172,7 @@ def test_table1_missing_cell_and_partial_counts(tmp_path):
     write_results(tmp_path, "insert_hole", "oracle", k_of_n(2, 3))
     table = table1(tally(str(tmp_path)), str(tmp_path))
     cells = table.rows[0][1]
-    assert cells[0] == ("1/3, 33.3%", "second") and cells[4] == ("2/3, 66.7%", "best")
+    assert cells[0] == ("1/3, 33.3% [6–79%]", "second") and cells[4] == ("2/3, 66.7% [21–94%]", "best")
     assert cells[1] == (ev.MISSING, "") and cells[2] == (ev.MISSING, "")
 
 
@@ -181,6 +182,7 @@ def test_table2_family_averages(tmp_path):
     assert table.header == ["", "Zero-Train", "IFM", "Forced-Zero", "Oracle"]
     assert table.rows[0] == ("Successes", [("3/8", ""), ("4/8", ""), ("3/8", ""), ("7/8", "")])
     assert table.rows[1] == ("Average SR", [("37.5%", ""), ("50.0%", ""), ("37.5%", ""), ("87.5%", "best")])
+    assert table.rows[2] == ("95% interval", [("[14–69%]", ""), ("[22–78%]", ""), ("[14–69%]", ""), ("[53–98%]", "")])
     assert "across 32 rollouts" in table.caption                     # the family only, not the baseline
 
 
@@ -189,7 +191,7 @@ def test_outputs_written_with_footer_and_figure_size(tmp_path):
     cfg = TableConfig(figure_size=(640, 400))
     paths = write_tables(str(tmp_path), cfg=cfg)
     names = sorted(os.path.basename(p) for p in paths)
-    assert names == ["fig3_family.png", "table1.md", "table1.tex", "table2.md", "table2.tex"]
+    assert names == ["fig3_family.png", "pairs.md", "pairs.tex", "table1.md", "table1.tex", "table2.md", "table2.tex"]
     digest = tally(str(tmp_path)).mapping_digest()[:12]
     for name in names[1:]:
         text = open(tmp_path / name).read()
@@ -222,3 +224,39 @@ def test_cli_tables_only(tmp_path, capsys):
     assert ev.main(["--results", str(tmp_path), "--data", str(tmp_path / "none"), "--task", "lift_can"]) == 2
     err = capsys.readouterr().err
     assert "no manifest for task 'lift_can'" in err and err.count("\n") == 1
+
+
+# ---------------------------------------------------------------------------
+# Statistics: Wilson intervals, exact McNemar, paired differences
+# ---------------------------------------------------------------------------
+
+def test_wilson_interval_matches_hand_worked_values():
+    # 21/50: p = .42, z^2/n = .076829; centre .425712, half-width .131962 (worked by hand)
+    lo, hi = ev.wilson(21, 50)
+    assert lo == pytest.approx(0.29375, abs=1e-4) and hi == pytest.approx(0.55767, abs=1e-4)
+    # 0/50: [0, (z^2/n) / (1 + z^2/n)] = [0, .071348]; 50/50 mirrors it
+    assert ev.wilson(0, 50) == pytest.approx((0.0, 0.071348), abs=1e-5)
+    assert ev.wilson(50, 50) == pytest.approx((1 - 0.071348, 1.0), abs=1e-5)
+    assert ev.interval_text(1, 4) == "[5–70%]"          # (.04559, .69936)
+
+
+def test_exact_mcnemar_matches_hand_worked_values():
+    # 8 vs 4 discordant: 2 * (C(12,0)+...+C(12,4)) / 2^12 = 2 * 794 / 4096
+    assert ev.mcnemar_exact(8, 4) == pytest.approx(2 * 794 / 4096) == ev.mcnemar_exact(4, 8)
+    assert ev.mcnemar_exact(6, 0) == pytest.approx(2 / 64)
+    assert ev.mcnemar_exact(0, 0) == 1.0 and ev.mcnemar_exact(3, 3) == 1.0    # capped at 1
+
+
+def test_pairs_table_per_task_and_pooled(tmp_path):
+    """Oracle vs IFM on 4 shared episodes of two tasks: discordant counts per task, summed when pooled."""
+    write_results(tmp_path, "put_shelf", "oracle", [True, True, False, True])
+    write_results(tmp_path, "put_shelf", "ifm", [True, False, False, False])
+    write_results(tmp_path, "lift_can", "oracle", [False, True, False, False])
+    write_results(tmp_path, "lift_can", "ifm", [True, False, True, False])
+    table = ev.pairs_table(tally(str(tmp_path)), str(tmp_path))
+    assert table.header == ["A vs B", "Put Shelf", "Lift Can", "Pooled"]
+    label, cells = table.rows[0]
+    assert label == "AFM Oracle vs IFM"
+    assert [c for c, _ in cells] == ["+50.0 pts (2:0, p 0.5)", "-25.0 pts (1:2, p 1)", "+12.5 pts (3:2, p 1)"]
+    assert all(c == ev.MISSING for c, _ in table.rows[2][1])     # Oracle vs UniVTAC-ACT*: no baseline here
+    assert ev.paired({50: True, 51: False}, {51: True, 52: True}) == ev.Paired(1, 0, 1)   # shared episodes only

@@ -55,6 +55,23 @@ CONDITIONS = {
 # Condition -> the arm whose checkpoint it loads (Sec. IV-C): Forced-Zero is the AFM Oracle checkpoint.
 CONDITION_ARMS = {"act": "act", "zero-train": "zero-train", "ifm": "ifm", "forced-zero": "afm", "oracle": "afm"}
 ORACLE_CONDITIONS = ("ifm", "oracle")   # given the paired demo's frames at evaluation
+# Future providers beyond the paper (oracle.py), each given to the AFM ('oracle') and the IFM checkpoint;
+# results go to <condition>@<provider>.jsonl, the oracle keeps the plain condition names.
+PROVIDERS = ("oracle", "visual-mismatch", "tactile-mismatch", "tactile-shift", "retrieval")
+MODEL_OF = {"oracle": "AFM", "ifm": "IFM"}
+PROVIDER_CONDITIONS = tuple(f"{c}@{p}" for p in PROVIDERS[1:] for c in ORACLE_CONDITIONS)
+ALL_CONDITIONS = (*CONDITIONS, *PROVIDER_CONDITIONS)
+
+
+def split_condition(condition: str) -> tuple[str, str]:
+    """'oracle@retrieval' -> ('oracle', 'retrieval'); a Table 1 condition -> (itself, 'oracle')."""
+    base, _, provider = condition.partition("@")
+    return base, provider or "oracle"
+
+
+def condition_label(condition: str) -> str:
+    base, provider = split_condition(condition)
+    return CONDITIONS[base] if provider == "oracle" else f"{MODEL_OF[base]} ({provider})"
 BASELINE = "act"
 FAMILY = ("zero-train", "ifm", "forced-zero", "oracle")  # Table 2 / Fig. 3 columns
 FAMILY_SHORT = {"zero-train": "Zero-Train", "ifm": "IFM", "forced-zero": "Forced-Zero", "oracle": "Oracle"}
@@ -86,6 +103,7 @@ class EvalConfig:
     results: str = "results"
     workers: int = 2                  # rollout processes (one torch thread each)
     envs: int = 8                     # episodes per worker stepped in lockstep, one batched forward per call
+    tactile_shift: int = 5            # stored frames the tactile-shift provider delays touch behind vision
     max_calls: int | None = None      # cap on policy calls per rollout; None = the task's horizon (the protocol).
                                       # A cap is a deviation: it is recorded in every line and table footer
     gif: str | None = None            # write the first rollout (first condition, first episode) as a GIF
@@ -106,12 +124,14 @@ class RolloutResult:
     seconds: float
     checkpoint: str           # sha256 (12 hex) of the checkpoint file that acted
     predicate_version: str    # version of the success predicate that judged it
-    condition: str            # CONDITIONS key; must match the file it is in
+    condition: str            # ALL_CONDITIONS key; must match the file it is in
     mapping: str              # sha256 (12 hex) of results/<task>/mapping.json's rows when it ran
     horizon: int              # policy-call limit in force: the task's horizon unless EvalConfig.max_calls capped it
+    future: dict | None = None  # what the future memory was given: provider, camera_demo, tactile_demo (the demos
+                                # whose camera / tactile frames it read), tactile_shift; None without a future
 
 
-REQUIRED_FIELDS = tuple(RolloutResult.__dataclass_fields__)
+REQUIRED_FIELDS = tuple(f for f in RolloutResult.__dataclass_fields__ if f != "future")
 
 
 def results_path(results_dir: str, task: str, condition: str) -> str:
@@ -177,7 +197,7 @@ class Tally:
 
     @property
     def tasks(self) -> list[str]:
-        return [t for t in TASK_NAMES if any((t, c) in self.counts for c in CONDITIONS)]
+        return [t for t in TASK_NAMES if any((t, c) in self.counts for c in ALL_CONDITIONS)]
 
     def total(self, condition: str) -> tuple[int, int] | None:
         """(successes, rollouts) of a condition over all tasks (the Average row), None if it never ran."""
@@ -210,7 +230,7 @@ def tally(results_dir: str, tasks: Sequence[str] = tuple(TASK_NAMES)) -> Tally:
     """
     out = Tally()
     for task in tasks:
-        for condition in CONDITIONS:
+        for condition in ALL_CONDITIONS:
             path = results_path(results_dir, task, condition)
             if not os.path.isfile(path):
                 continue
@@ -366,17 +386,19 @@ def table1(t: Tally, results_dir: str, cfg: TableConfig = TableConfig()) -> Tabl
 PAIRS = (("oracle", "ifm"), ("oracle", "forced-zero"), ("oracle", "act"), ("zero-train", "act"))
 
 
-def pairs_table(t: Tally, results_dir: str, pairs=PAIRS) -> Table:
+def pairs_table(t: Tally, results_dir: str,
+                pairs=PAIRS + tuple((c, split_condition(c)[0]) for c in PROVIDER_CONDITIONS)) -> Table:
     """Paired differences over shared episodes, per task and pooled over tasks, with exact McNemar p."""
-    rows, pooled = [], []
+    rows = []
     for a, b in pairs:
         per_task = [paired(t.outcomes[task, a], t.outcomes[task, b])
                     if (task, a) in t.outcomes and (task, b) in t.outcomes else None for task in t.tasks]
         present = [d for d in per_task if d is not None]
-        total = sum(present[1:], present[0]) if present else None
-        rows.append((f"{CONDITIONS[a]} vs {CONDITIONS[b]}", [(paired_text(d), "") for d in per_task]))
-        pooled.append((paired_text(total), ""))
-    rows = [(label, cells + [p]) for (label, cells), p in zip(rows, pooled)]
+        if not present and (a, b) not in PAIRS:
+            continue                                   # provider comparisons appear once they have rollouts
+        pooled = sum(present[1:], present[0]) if present else None
+        rows.append((f"{condition_label(a)} vs {condition_label(b)}",
+                     [(paired_text(d), "") for d in (*per_task, pooled)]))
     caption = ("Paired differences, A minus B, in points of success rate over the episodes both ran (same reset "
                "seeds); in brackets the episodes only A : only B succeeded and the exact two-sided McNemar p. "
                "Pooled: discordant episodes summed over tasks. Measured by this project in pybullet.")
@@ -394,6 +416,67 @@ def table2(t: Tally, results_dir: str, cfg: TableConfig = TableConfig()) -> Tabl
     rollouts = sum(p[1] for p in totals if p)
     caption = f"AFM-family average performance across {rollouts} rollouts, measured by this project in pybullet."
     return Table(["", *FAMILY_SHORT.values()], [successes, average, interval], [], caption, t.footer(results_dir))
+
+
+def provider_rows() -> list[tuple[str, str]]:
+    """(condition key, label) of Table 3: each provider given to AFM, then to IFM."""
+    return [(base if p == "oracle" else f"{base}@{p}", f"{MODEL_OF[base]} ({p})")
+            for p in PROVIDERS for base in ("oracle", "ifm")]
+
+
+def table3(t: Tally, results_dir: str, cfg: TableConfig = TableConfig()) -> Table:
+    """Table 3 (beyond the paper): every future provider x {AFM, IFM}, per task and averaged, with intervals."""
+    rows = [(label, [(cell_text(*t.counts[task, key]) if (task, key) in t.counts else MISSING, "")
+                     for task in t.tasks] + [(cell_text(*t.total(key), cfg.average_decimals) if t.total(key)
+                                              else MISSING, "")])
+            for key, label in provider_rows()]
+    caption = ("Future providers (beyond the paper) given to the AFM and the IFM checkpoints: the oracle, the oracle "
+               "with one effect put back (visual or tactile future of another episode, tactile delayed), and "
+               "retrieval of the nearest training demo. Wilson 95 % intervals in brackets; measured by this project "
+               "in pybullet.")
+    return Table(["Provider", *(TASK_NAMES[task] for task in t.tasks), "Average"], rows, [], caption,
+                 t.footer(results_dir))
+
+
+def provider_chart(t: Tally, results_dir: str, cfg: TableConfig = TableConfig()) -> Image.Image:
+    """Bars beside Fig. 3: average success of AFM and IFM under each provider, Wilson 95 % whiskers."""
+    width, height = cfg.figure_size
+    font = ImageFont.load_default(size=cfg.font_size)
+    small = ImageFont.load_default(size=max(8, cfg.font_size - 5))
+    img = Image.new("RGB", (width, height), "white")
+    draw = ImageDraw.Draw(img)
+    left, right, upper, lower = 70, width - 30, 50, height - 80
+    draw.text((width // 2, 20), "Success by future provider, AFM vs IFM (this project, pybullet)",
+              fill="black", font=font, anchor="mm")
+    for tick in range(0, 101, 20):
+        y = lower - (lower - upper) * tick / 100
+        draw.line([(left, y), (right, y)], fill=(225, 225, 225))
+        draw.text((left - 8, y), f"{tick}%", fill="black", font=font, anchor="rm")
+    draw.line([(left, upper), (left, lower), (right, lower)], fill="black", width=2)
+    slot = (right - left) / len(PROVIDERS)
+    colours = {"oracle": (60, 120, 60), "ifm": (110, 150, 200)}
+    for i, (key, _) in enumerate(provider_rows()):
+        group, base = divmod(i, 2)
+        x0 = left + slot * (group + 0.15 + 0.35 * base)
+        x1 = x0 + slot * 0.33
+        if base == 0:
+            draw.text((left + slot * (group + 0.5), lower + 14), PROVIDERS[group], fill="black", font=small,
+                      anchor="mm")
+        total = t.total(key)
+        if total is None:
+            continue
+        y = lower - (lower - upper) * total[0] / total[1]
+        draw.rectangle([x0, y, x1, lower], fill=colours[split_condition(key)[0]], outline="black")
+        lo, hi = (lower - (lower - upper) * v for v in wilson(*total))
+        mid = (x0 + x1) / 2
+        draw.line([(mid, lo), (mid, hi)], fill="black", width=1)
+        draw.text((mid, hi - 8), percent(*total, 0), fill="black", font=small, anchor="mm")
+    draw.text((right, upper - 10), "green AFM, blue IFM", fill="black", font=small, anchor="rm")
+    footer = t.footer(results_dir)
+    chars_per_line = max(20, int(len(footer) * (width - 20) / max(1.0, draw.textlength(footer, font=small))))
+    for row, text in enumerate(textwrap.wrap(footer, chars_per_line)):
+        draw.text((10, lower + 34 + row * (cfg.font_size - 2)), text, fill=(90, 90, 90), font=small)
+    return img
 
 
 def to_markdown(table: Table) -> str:
@@ -495,17 +578,23 @@ def write_atomic(path: str, data: bytes) -> None:
 
 def write_tables(results_dir: str, tasks: Sequence[str] = tuple(TASK_NAMES),
                  cfg: TableConfig = TableConfig()) -> list[str]:
-    """Regenerate table1.{md,tex}, table2.{md,tex}, pairs.{md,tex} and fig3_family.png in results_dir; returns
-    their paths."""
+    """Regenerate table1.{md,tex}, table2.{md,tex}, pairs.{md,tex} and fig3_family.png in results_dir, and
+    table3.{md,tex} with fig_providers.png once a provider beyond the oracle has rollouts; returns their paths."""
     t = tally(results_dir, tasks)
     outputs = {}
     for name, table in (("table1", table1(t, results_dir, cfg)), ("table2", table2(t, results_dir, cfg)),
                         ("pairs", pairs_table(t, results_dir))):
         outputs[f"{name}.md"] = to_markdown(table).encode()
         outputs[f"{name}.tex"] = to_latex(table).encode()
-    png = io.BytesIO()
-    family_chart(t, results_dir, cfg).save(png, format="PNG")
-    outputs["fig3_family.png"] = png.getvalue()
+    figures = {"fig3_family.png": family_chart}
+    if any(key in PROVIDER_CONDITIONS for _, key in t.counts):      # Table 3 once a provider has rollouts
+        outputs["table3.md"], outputs["table3.tex"] = (f(table3(t, results_dir, cfg)).encode()
+                                                       for f in (to_markdown, to_latex))
+        figures["fig_providers.png"] = provider_chart
+    for name, draw in figures.items():
+        png = io.BytesIO()
+        draw(t, results_dir, cfg).save(png, format="PNG")
+        outputs[name] = png.getvalue()
     paths = []
     for name, data in outputs.items():
         path = os.path.join(results_dir, name)
@@ -564,6 +653,7 @@ def check_mapping(results_dir: str, data_dir: str, task: str, episodes: Sequence
     """
     path = mapping_path(results_dir, task)
     rows: dict[int, int] = {}
+    stored: dict = {}
     if os.path.isfile(path):
         try:
             with open(path) as f:
@@ -585,7 +675,8 @@ def check_mapping(results_dir: str, data_dir: str, task: str, episodes: Sequence
     if set(episodes) - set(rows) or not os.path.isfile(path):
         rows.update({e: seeds[e] for e in episodes})
         mapping = {"task": task, "episodes": {str(e): s for e, s in sorted(rows.items())},
-                   "manifest_sha256": manifest_digest(data_dir, task), "sha256": rows_digest(rows)}
+                   "manifest_sha256": manifest_digest(data_dir, task), "sha256": rows_digest(rows),
+                   **({"providers": stored["providers"]} if "providers" in stored else {})}
         write_atomic(path, (json.dumps(mapping, indent=1) + "\n").encode())
     return {"episodes": rows, "sha256": rows_digest(rows)}
 
@@ -607,14 +698,15 @@ def check_sim(data_dir: str, task: str, sim: sim_tasks.SimConfig) -> dict:
 
 
 def checkpoint_path(runs: str, preset: str, task: str, condition: str) -> str:
-    return os.path.join(train.run_dir(runs, preset, task, CONDITION_ARMS[condition]), "final.pt")
+    return os.path.join(train.run_dir(runs, preset, task, CONDITION_ARMS[split_condition(condition)[0]]), "final.pt")
 
 
 def check_checkpoint(path: str, condition: str, task: str, preset: str, sim: sim_tasks.SimConfig,
                      manifest: dict) -> dict:
     """The checkpoint the paper names for `condition` (Sec. IV-C), refused (one line) unless it is
     of that arm, task and preset, trained on these demos, for these image sizes and cameras."""
-    ckpt = train.load_checkpoint(path, CONDITION_ARMS[condition], task, preset)
+    arm = CONDITION_ARMS[split_condition(condition)[0]]
+    ckpt = train.load_checkpoint(path, arm, task, preset)
     cfg = ckpt["preset_config"]
     sizes = {"image_size": (tuple(cfg["image_size"]), tuple(sim.image_size)),
              "tactile_size": (tuple(cfg["tactile_size"]), tuple(sim.tactile_config().size))}
@@ -629,7 +721,7 @@ def check_checkpoint(path: str, condition: str, task: str, preset: str, sim: sim
     if ckpt["data"]["demos_sha256"] != here:
         raise ValueError(f"{path}: trained on other demos (its demos sha256 {ckpt['data']['demos_sha256'][:12]} "
                          f"differs from the data's {here[:12]}); retrain it with `python train.py --arm "
-                         f"{CONDITION_ARMS[condition]} --task {task} --preset {preset}` or point --data at its demos")
+                         f"{arm} --task {task} --preset {preset}` or point --data at its demos")
     return ckpt
 
 
@@ -665,7 +757,7 @@ def future_inputs(condition: str, reference: EncodedReference | None, p: int) ->
     """The only per-condition difference in a rollout: what the future memory is given (Sec. IV-C)."""
     if condition == "forced-zero":
         return {"forced_zero": True}                  # the AFM checkpoint with every slot zeroed
-    if condition in ORACLE_CONDITIONS:
+    if split_condition(condition)[0] in ORACLE_CONDITIONS:
         return {"future_streams": reference.at(p)}
     return {}                                         # baseline: no future; Zero-Train: its own literal zeros
 
@@ -813,12 +905,13 @@ class Job:
     horizon: int
     data_dir: str
     sim: dict                    # SimConfig.to_dict()
+    future: dict | None = None   # ifm/oracle: what to give the future memory (see plan_future)
     gif: str | None = None       # capture this rollout as an animated GIF
     gif_scale: int = 3
     record: bool = True          # False: a finished episode replayed only for its GIF
 
 
-_WORKER: dict = {"envs": {}, "policy": None}
+_WORKER: dict = {"envs": {}, "policy": None, "library": {}}
 
 
 def init_worker() -> None:
@@ -855,6 +948,52 @@ def worker_envs(task: str, sim: dict, count: int) -> list[sim_tasks.Env]:
     return envs[:count]
 
 
+@torch.no_grad()
+def first_frame_feature(policy: act.ACTPolicy, images: dict[str, np.ndarray]) -> np.ndarray:
+    """The frozen future encoder's vision feature ('H', Eq. 3) of one frame: name -> (H, W, 3). -> (D,)"""
+    frames = {n: train.image_tensor(np.array(images[n]))[None, None] for n in policy.future.encoders.stream_names}
+    return policy.future.encode_frames(frames)["H"][0, 0].numpy()
+
+
+def retrieval_library(job: Job, policy: act.ACTPolicy, load) -> dict[int, np.ndarray]:
+    """Training episode -> first-frame feature of its demo, cached per worker for (checkpoint, task)."""
+    key = (job.checkpoint_sha, job.task)
+    if key not in _WORKER["library"]:
+        _WORKER["library"] = {key: {e: first_frame_feature(policy, {n: x[0] for n, x in load(e, seed).frames.items()})
+                                    for e, seed in job.future["library"]}}
+    return _WORKER["library"][key]
+
+
+def provide(job: Job, policy: act.ACTPolicy, env: sim_tasks.Env) -> tuple[oracle.ReferenceTrajectory, dict]:
+    """The future of one rollout by its provider (oracle.py), and the record of what it was.
+
+    Only `retrieval` looks at the environment: it resets to the episode's seed
+    to see the first observation (the rollout resets again, to the same state)
+    and never opens an evaluation demo.
+    """
+    spec = job.future
+    ocfg = oracle.OracleConfig(n_future=policy.afm_cfg.n_future, frame_every=env.sim.frame_every)
+
+    def load(episode: int, seed: int) -> oracle.ReferenceTrajectory:
+        return oracle.load_reference(job.data_dir, job.task, episode, seed, ocfg, policy.cfg.cameras)
+
+    if spec["provider"] == "retrieval":
+        library = retrieval_library(job, policy, load)
+        demo = oracle.nearest_demo(first_frame_feature(policy, env.reset(job.seed)["images"]), library)
+        reference = load(demo, dict(job.future["library"])[demo])
+        return reference, {"provider": "retrieval", "camera_demo": demo, "tactile_demo": demo, "tactile_shift": 0}
+    own = load(job.episode, job.seed)
+    donor = load(spec["donor"], spec["donor_seed"]) if "donor" in spec else None
+    reference = {"oracle": lambda: own,
+                 "visual-mismatch": lambda: oracle.visual_mismatch(own, donor),
+                 "tactile-mismatch": lambda: oracle.tactile_mismatch(own, donor),
+                 "tactile-shift": lambda: oracle.tactile_shift(own, spec["shift"])}[spec["provider"]]()
+    record = {"provider": spec["provider"], "tactile_shift": spec.get("shift", 0),
+              "camera_demo": spec["donor"] if spec["provider"] == "visual-mismatch" else job.episode,
+              "tactile_demo": spec["donor"] if spec["provider"] == "tactile-mismatch" else job.episode}
+    return reference, record
+
+
 def run_group(jobs: tuple[Job, ...]) -> list[tuple[Job, RolloutResult]]:
     """Rollouts of one (task, condition, checkpoint) in a worker, stepped in lockstep: same evaluator,
     preprocessing, statistics, aggregation and horizon for all. Each line's `seconds` is its share of the
@@ -863,23 +1002,24 @@ def run_group(jobs: tuple[Job, ...]) -> list[tuple[Job, RolloutResult]]:
     policy, stats = worker_policy(first.checkpoint, first.checkpoint_sha)
     envs = worker_envs(first.task, first.sim, len(jobs))
     t0 = time.perf_counter()
-    references = [None] * len(jobs)
-    if first.condition in ORACLE_CONDITIONS:   # the verified demo of each episode's own reset (Sec. IV-A)
-        ocfg = oracle.OracleConfig(n_future=policy.afm_cfg.n_future, frame_every=envs[0].sim.frame_every)
-        references = [EncodedReference.encode(policy, oracle.load_reference(j.data_dir, j.task, j.episode, j.seed,
-                                                                            ocfg, policy.cfg.cameras)) for j in jobs]
+    references, given = [None] * len(jobs), [None] * len(jobs)
+    if first.future is not None:
+        provided = [provide(j, policy, env) for j, env in zip(jobs, envs)]
+        references = [EncodedReference.encode(policy, ref) for ref, _ in provided]
+        given = [record for _, record in provided]
     traces = rollouts(envs, policy, stats, first.condition, [j.seed for j in jobs], first.horizon, references,
                       [bool(j.gif) for j in jobs])
     seconds = time.perf_counter() - t0
     calls = sum(t.steps for t in traces)
     out = []
-    for job, env, trace in zip(jobs, envs, traces):
+    for job, env, trace, future in zip(jobs, envs, traces, given):
         if job.gif:
             write_gif(job.gif, trace.frames, env.cameras, env.sim.control_hz, job.gif_scale)
         out.append((job, RolloutResult(episode=job.episode, seed=job.seed, success=trace.success, steps=trace.steps,
                                        seconds=round(seconds * trace.steps / max(1, calls), 3),
                                        checkpoint=job.checkpoint_sha, predicate_version=env.task.predicate_version,
-                                       condition=job.condition, mapping=job.mapping, horizon=job.horizon)))
+                                       condition=job.condition, mapping=job.mapping, horizon=job.horizon,
+                                       future=future)))
     return out
 
 
@@ -898,6 +1038,50 @@ def group_jobs(jobs: list[Job], envs: int, workers: int) -> list[tuple[Job, ...]
 # The evaluation: checks first, then rollouts, then the tables
 # ---------------------------------------------------------------------------
 
+def plan_future(condition: str, task: str, episodes: Sequence[int], train_episodes: Sequence[int], cfg: EvalConfig,
+                seeds: dict[int, int]) -> dict[int, dict | None]:
+    """episode -> the provider's plan for its future (None for conditions without one).
+
+    Mismatched futures come from a fixed derangement (oracle.derangement) of
+    the split the episodes belong to (evaluation 50-99, development, training;
+    otherwise of the selection), so evaluating a subset gives each episode the
+    donor it gets in the full run. Retrieval searches the checkpoint's own
+    training demos only. The plan is written to mapping.json (`providers`).
+    """
+    base, provider = split_condition(condition)
+    if base not in ORACLE_CONDITIONS:
+        return {e: None for e in episodes}
+    if provider == "retrieval":
+        manifest = oracle.load_manifest(cfg.data, task)["episodes"]
+        library = [(e, manifest[str(e)]["seed"]) for e in train_episodes]
+        return {e: {"provider": provider, "library": library} for e in episodes}
+    if provider in ("oracle", "tactile-shift"):
+        extra = {"shift": cfg.tactile_shift} if provider == "tactile-shift" else {}
+        plans = {e: {"provider": provider, **extra} for e in episodes}
+    else:
+        pool = next((list(s) for s in train.split_episodes(task).values() if set(episodes) <= set(s)), episodes)
+        donors = oracle.derangement(pool)
+        donor_seeds = manifest_seeds(cfg.data, task, sorted({donors[e] for e in episodes}), cfg.preset)
+        plans = {e: {"provider": provider, "donor": donors[e], "donor_seed": donor_seeds[donors[e]]} for e in episodes}
+    record_plans(cfg.results, task, provider, plans)
+    return plans
+
+
+def record_plans(results_dir: str, task: str, provider: str, plans: dict[int, dict]) -> None:
+    """mapping.json's `providers` section: provider -> episode -> its plan; a changed plan is refused."""
+    path = mapping_path(results_dir, task)
+    with open(path) as f:
+        mapping = json.load(f)
+    stored = mapping.setdefault("providers", {}).setdefault(provider, {})
+    for e, plan in plans.items():
+        if stored.get(str(e), plan) != plan:
+            raise ValueError(f"{path}: episode {e} was given {stored[str(e)]} under {provider}, this run would give "
+                             f"{plan} (another --tactile-shift?); use the same settings or another --results")
+    if any(str(e) not in stored for e in plans):
+        stored.update({str(e): plan for e, plan in sorted(plans.items())})
+        write_atomic(path, (json.dumps(mapping, indent=1) + "\n").encode())
+
+
 def plan_task(task: str, conditions: Sequence[str], episodes: Sequence[int], cfg: EvalConfig) -> list[Job]:
     """Every check for one task, then one job per (condition, episode); finished ones get record=False."""
     preset = train.PRESETS[cfg.preset]
@@ -909,7 +1093,8 @@ def plan_task(task: str, conditions: Sequence[str], episodes: Sequence[int], cfg
     jobs = []
     for condition in conditions:
         path = checkpoint_path(cfg.runs, cfg.preset, task, condition)
-        check_checkpoint(path, condition, task, cfg.preset, sim, manifest)
+        ckpt = check_checkpoint(path, condition, task, cfg.preset, sim, manifest)
+        futures = plan_future(condition, task, episodes, ckpt["data"]["train_episodes"], cfg, mapping["episodes"])
         sha = file_sha12(path)
         results = results_path(cfg.results, task, condition)
         done = read_results(results) if os.path.isfile(results) else {}
@@ -919,7 +1104,7 @@ def plan_task(task: str, conditions: Sequence[str], episodes: Sequence[int], cfg
                     raise ValueError(f"{results}: episode {e} ran with {key} {record[key]!r}, this evaluation uses "
                                      f"{want!r}; move the file away to re-evaluate {condition}")
         jobs += [Job(task, condition, e, mapping["episodes"][e], path, sha, mapping["sha256"][:12], horizon,
-                     cfg.data, sim.to_dict(), record=e not in done) for e in episodes]
+                     cfg.data, sim.to_dict(), future=futures[e], record=e not in done) for e in episodes]
     return jobs
 
 
@@ -1021,12 +1206,28 @@ def parse_conditions(text: str) -> list[str]:
     return conditions
 
 
+def with_providers(conditions: list[str], text: str) -> list[str]:
+    """The conditions, each oracle-fed one (ifm, oracle) once per provider of --providers."""
+    providers = [p.strip() for p in text.split(",")]
+    if any(p not in PROVIDERS for p in providers) or len(set(providers)) != len(providers):
+        raise ValueError(f"--providers {text}: use distinct names from {', '.join(PROVIDERS)}")
+    if providers != ["oracle"] and not set(conditions) & set(ORACLE_CONDITIONS):
+        raise ValueError(f"--providers {text}: providers feed the ifm and oracle conditions; add one to --conditions")
+    return [c if p == "oracle" else f"{c}@{p}" for c in conditions
+            for p in (providers if c in ORACLE_CONDITIONS else ["oracle"])]
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0],
                                      formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     parser.add_argument("--task", default=None,
                         help="task name, comma list, or 'all' (default: put_shelf; with --tables-only: all)")
     parser.add_argument("--conditions", default=",".join(CONDITIONS), help="comma list of Table 1 conditions")
+    parser.add_argument("--providers", default="oracle",
+                        help="futures for the ifm and oracle conditions (beyond the paper): comma list of "
+                             + ", ".join(PROVIDERS) + "; results of non-oracle ones go to <condition>@<provider>.jsonl")
+    parser.add_argument("--tactile-shift", type=int, default=EvalConfig.tactile_shift,
+                        help="tactile-shift provider: stored frames the tactile futures lag behind vision")
     parser.add_argument("--episodes", default=None, help="episodes, e.g. 50-99 (default: the task's --split)")
     parser.add_argument("--split", default="eval", choices=("train", "dev", "eval"),
                         help="eval: 50-99 (the tables); dev: 100-119 (+40-49 Put Shelf) for recipe choices; "
@@ -1060,6 +1261,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         for flag, value in (("--workers", args.workers), ("--envs", args.envs), ("--max-calls", args.max_calls)):
             if value is not None and value < 1:
                 raise ValueError(f"{flag} {value}: must be at least 1")
+        if args.tactile_shift < 0:
+            raise ValueError(f"--tactile-shift {args.tactile_shift}: must be >= 0 stored frames")
         tasks = parse_tasks(args.task or "put_shelf")
         for task in tasks:
             sim_tasks.get_task(task)   # tasks the simulator does not build yet are refused before any work
@@ -1074,13 +1277,15 @@ def main(argv: Sequence[str] | None = None) -> int:
             print(f"wrote {args.fig2} ({tasks[0]}, episode {episode})")
             return 0
         results = args.results if args.split == "eval" else os.path.join(args.results, args.split)
-        cfg = EvalConfig(args.preset, args.data, args.runs, results, args.workers, args.envs, args.max_calls, args.gif)
+        cfg = EvalConfig(preset=args.preset, data=args.data, runs=args.runs, results=results, workers=args.workers,
+                         envs=args.envs, tactile_shift=args.tactile_shift, max_calls=args.max_calls, gif=args.gif)
+        conditions = with_providers(parse_conditions(args.conditions), args.providers)
         episodes = sim_tasks.parse_episodes(args.episodes) if args.episodes else None
         if args.bench:
-            bench(tasks, parse_conditions(args.conditions),
+            bench(tasks, conditions,
                   episodes or list(train.split_episodes(tasks[0])[args.split])[:8], cfg)
             return 0
-        evaluate(tasks, parse_conditions(args.conditions), episodes, cfg, split=args.split)
+        evaluate(tasks, conditions, episodes, cfg, split=args.split)
         print(open(os.path.join(results, "table1.md")).read())
     except (ValueError, FileNotFoundError) as err:
         print(f"evaluate.py: {err}", file=sys.stderr)

@@ -257,3 +257,68 @@ def load_reference(data_dir: str, task: str, episode: int, seed: int, cfg: Oracl
     if entry.get("frames") != T:
         raise ValueError(f"{path}: {T} frames but {mpath} says {entry.get('frames')}; re-record the demo")
     return ReferenceTrajectory(frames=MappingProxyType(streams), cfg=cfg)
+
+
+# ---------------------------------------------------------------------------
+# Providers beyond the paper: the oracle with one effect put back
+# ---------------------------------------------------------------------------
+# Each returns a ReferenceTrajectory (images only), like the oracle, so every
+# provider goes through the same Eq. 1-2 gathering and the same evaluator.
+
+def derangement(episodes: Sequence[int]) -> dict[int, int]:
+    """The fixed donor of each episode: the next one in sorted order (the last takes the first). Never the
+    episode itself when there are two or more; the same list always gives the same pairs."""
+    order = sorted(episodes)
+    if len(order) < 2:
+        raise ValueError(f"a mismatched future needs at least 2 evaluation episodes, got {order}")
+    return {e: order[(i + 1) % len(order)] for i, e in enumerate(order)}
+
+
+def phase_aligned(frames: np.ndarray, T: int) -> np.ndarray:
+    """A donor stream resampled to T frames at the same phase of its own demo (first to first, last to
+    last), so a mismatched stream still runs from start to success alongside the paired one."""
+    idx = np.floor(np.linspace(0, len(frames) - 1, T) + 0.5).astype(np.int64)
+    out = frames[idx]
+    out.flags.writeable = False
+    return out
+
+
+def mixed_reference(own: ReferenceTrajectory, donor: ReferenceTrajectory, from_donor: Sequence[str]
+                    ) -> ReferenceTrajectory:
+    """`own` with the streams `from_donor` replaced by the donor demo's, phase-aligned to own's length."""
+    T = own.n_frames
+    frames = {n: phase_aligned(donor.frames[n], T) if n in from_donor else x for n, x in own.frames.items()}
+    return ReferenceTrajectory(frames=MappingProxyType(frames), cfg=own.cfg)
+
+
+def visual_mismatch(own: ReferenceTrajectory, donor: ReferenceTrajectory) -> ReferenceTrajectory:
+    """Effect 1: camera futures of another episode's verified demo (not executable from this initial state),
+    tactile futures of the paired demo."""
+    return mixed_reference(own, donor, [n for n in own.streams if n not in TACTILE_STREAMS])
+
+
+def tactile_mismatch(own: ReferenceTrajectory, donor: ReferenceTrajectory) -> ReferenceTrajectory:
+    """Effect 3: the paired camera futures with another episode's tactile futures."""
+    return mixed_reference(own, donor, TACTILE_STREAMS)
+
+
+def tactile_shift(own: ReferenceTrajectory, k: int) -> ReferenceTrajectory:
+    """Effect 3, timing: the paired demo with its tactile streams delayed by k stored frames relative to
+    vision (frame t shows the contact of frame t - k; the first k repeat frame 0)."""
+    if k < 0:
+        raise ValueError(f"tactile shift k={k}: must be >= 0 stored frames")
+    idx = np.maximum(np.arange(own.n_frames) - k, 0)
+    frames = {n: x[idx] if n in TACTILE_STREAMS else x for n, x in own.frames.items()}
+    for x in frames.values():
+        x.flags.writeable = False
+    return ReferenceTrajectory(frames=MappingProxyType(frames), cfg=own.cfg)
+
+
+def nearest_demo(first: np.ndarray, library: Mapping[int, np.ndarray]) -> int:
+    """Retrieval: the library episode whose first head-camera feature is nearest (L2) to `first`, (D,).
+    `library` maps training episode -> (D,) feature of its demo's first frame; ties go to the lower episode."""
+    if not library:
+        raise ValueError("retrieval needs a non-empty library of training demos")
+    episodes = sorted(library)
+    distances = [float(np.sum((library[e] - first) ** 2)) for e in episodes]
+    return episodes[int(np.argmin(distances))]

@@ -225,6 +225,57 @@ def test_bench_prints_one_row_per_condition_and_setting(bench, capsys):
     assert sorted(os.listdir(root)) == before
 
 
+def test_every_provider_runs_end_to_end_and_records_what_it_gave(bench, tmp_path):
+    """--providers with all five: each ifm/oracle rollout's line and mapping.json say which demos (and which
+    tactile delay) its future came from; Table 3, its figure and the provider pairs are written."""
+    _, data, runs = bench
+    mine = str(tmp_path / "data")
+    shutil.copytree(data, mine)
+    sim_tasks.record(TASK, [51], mine, SIM, workers=1)                # the donor of episode 50 (derangement of 50-99)
+    conditions = ev.with_providers(["act", "ifm", "oracle"], ",".join(ev.PROVIDERS))
+    assert conditions[:3] == ["act", "ifm", "ifm@visual-mismatch"] and len(conditions) == 11
+    cfg = EvalConfig(preset="smoke", data=mine, runs=runs, results=str(tmp_path / "results"), workers=1,
+                     max_calls=MAX_CALLS)
+    ran = {r.condition: r for r in ev.evaluate([TASK], conditions, EVAL, cfg, log=lambda *_: None)}
+    assert set(ran) == set(conditions) and ran["act"].future is None
+    gave = {c: (r.future["camera_demo"], r.future["tactile_demo"], r.future["tactile_shift"])
+            for c, r in ran.items() if r.future}
+    for model in ("ifm", "oracle"):
+        assert gave[model] == (50, 50, 0)
+        assert gave[f"{model}@visual-mismatch"] == (51, 50, 0) and gave[f"{model}@tactile-mismatch"] == (50, 51, 0)
+        assert gave[f"{model}@tactile-shift"] == (50, 50, 5) and gave[f"{model}@retrieval"] == (0, 0, 0)
+    mapping = json.load(open(ev.mapping_path(cfg.results, TASK)))
+    assert mapping["providers"]["visual-mismatch"]["50"]["donor"] == 51
+    assert mapping["providers"]["tactile-shift"]["50"] == {"provider": "tactile-shift", "shift": 5}
+    assert "AFM (retrieval)" in open(os.path.join(cfg.results, "table3.md")).read()
+    assert "AFM (tactile-shift) vs AFM Oracle" in open(os.path.join(cfg.results, "pairs.md")).read()
+    assert Image.open(os.path.join(cfg.results, "fig_providers.png")).size == ev.TableConfig().figure_size
+    with pytest.raises(ValueError, match="another --tactile-shift"):
+        ev.evaluate([TASK], ["oracle@tactile-shift"], EVAL, dataclasses.replace(cfg, tactile_shift=3),
+                    log=lambda *_: None)
+    with pytest.raises(ValueError, match="--providers"):
+        ev.with_providers(["act"], "retrieval")
+
+
+def test_retrieval_never_opens_an_evaluation_demo(bench, monkeypatch):
+    """The retrieval provider reads only the checkpoint's training demos: episode 50's own demo stays shut."""
+    _, data, runs = bench
+    policy, _ = load_policy(bench, "oracle")
+    seeds = {e: oracle.load_manifest(data, TASK)["episodes"][str(e)]["seed"] for e in (0, 50)}
+    job = ev.Job(TASK, "oracle@retrieval", 50, seeds[50], "x.pt", "sha-retrieval", "m", MAX_CALLS, data, SIM.to_dict(),
+                 future={"provider": "retrieval", "library": [(0, seeds[0])]})
+    opened = []
+    real = oracle.load_reference
+
+    def spy(data_dir, task, episode, *args, **kwargs):
+        opened.append(episode)
+        return real(data_dir, task, episode, *args, **kwargs)
+    monkeypatch.setattr(oracle, "load_reference", spy)
+    with sim_tasks.make_env(TASK, SIM) as env:
+        reference, record = ev.provide(job, policy, env)
+    assert opened and set(opened) == {0} and record["camera_demo"] == 0 and reference.n_frames > 0
+
+
 def test_camera_contract_refused(bench):
     policy, stats = load_policy(bench, "act")
     with sim_tasks.make_env("lift_can", SIM) as env:     # head + wrist cameras; the policy reads head only

@@ -13,6 +13,7 @@ import h5py
 import numpy as np
 import pytest
 
+import oracle
 from oracle import (OracleConfig, ReferenceTrajectory, load_reference, rollout_tau_ref, sample_indices,
                     sample_window)
 
@@ -274,3 +275,70 @@ def test_pairing_refuses_every_mismatch(tmp_path, kind, error, names):
     message = str(info.value)
     assert names in message and "\n" not in message
     assert any(fix in message for fix in ("record", "re-record", "--data", "mapping"))  # says what to do
+
+
+# ---------------------------------------------------------------------------
+# Providers beyond the paper: the oracle with one effect put back
+# ---------------------------------------------------------------------------
+
+def two_demos(tmp_path) -> tuple[ReferenceTrajectory, ReferenceTrajectory]:
+    """Episode 50 (T 12) and episode 51 (T 7, stream values offset by 100) as references."""
+    folder = tmp_path / TASK
+    write_demo(folder, 50, seed=1050, T=12)
+    write_demo(folder, 51, seed=1051, T=7)
+    write_manifest(folder, {50: {"seed": 1050, "T": 12}, 51: {"seed": 1051, "T": 7}})
+    cfg = OracleConfig(n_future=4)
+    return load_reference(str(tmp_path), TASK, 50, 1050, cfg), load_reference(str(tmp_path), TASK, 51, 1051, cfg)
+
+
+def assert_images_only(ref: ReferenceTrajectory, T: int) -> None:
+    assert [f.name for f in dataclasses.fields(ReferenceTrajectory)] == ["frames", "cfg"]
+    assert ref.streams == ("cam_high", "tac_left", "tac_right") and ref.n_frames == T
+    for frames in ref.frames.values():
+        assert frames.dtype == np.uint8 and frames.shape == (T, H, W, 3) and not frames.flags.writeable
+    assert set(ref.window(5)) == {"cam_high", "tac_left", "tac_right", "phase", "mask"}
+
+
+def test_mismatched_providers_swap_one_modality_phase_aligned(tmp_path):
+    own, donor = two_demos(tmp_path)
+    vis = oracle.visual_mismatch(own, donor)
+    assert_images_only(vis, 12)
+    phase_aligned = np.floor(np.linspace(0, 6, 12) + 0.5).astype(int)       # donor frame at the same phase
+    np.testing.assert_array_equal(vis.frames["cam_high"], donor.frames["cam_high"][phase_aligned])
+    assert vis.frames["cam_high"][[0, -1], 0, 0, 0].tolist() == [donor.frames["cam_high"][0, 0, 0, 0],
+                                                                  donor.frames["cam_high"][6, 0, 0, 0]]
+    for name in ("tac_left", "tac_right"):
+        assert vis.frames[name] is own.frames[name]                  # the paired demo's touch, untouched
+    tac = oracle.tactile_mismatch(own, donor)
+    assert_images_only(tac, 12)
+    assert tac.frames["cam_high"] is own.frames["cam_high"]
+    assert tac.frames["tac_left"][-1, 0, 0, 0] == donor.frames["tac_left"][-1, 0, 0, 0]
+
+
+def test_tactile_shift_delays_touch_behind_vision(tmp_path):
+    own, _ = two_demos(tmp_path)
+    shifted = oracle.tactile_shift(own, 5)
+    assert_images_only(shifted, 12)
+    assert shifted.frames["cam_high"] is own.frames["cam_high"]
+    assert shifted.frames["tac_left"][:, 0, 0, 0].tolist() == [frame_value(1, max(0, t - 5)) for t in range(12)]
+    assert oracle.tactile_shift(own, 0).frames["tac_right"].tolist() == own.frames["tac_right"].tolist()
+    with pytest.raises(ValueError, match="k=-1"):
+        oracle.tactile_shift(own, -1)
+
+
+def test_derangement_never_pairs_an_episode_with_itself():
+    for episodes in ([50, 51], list(range(50, 100)), [7, 3, 5]):
+        donors = oracle.derangement(episodes)
+        assert sorted(donors) == sorted(episodes) and sorted(donors.values()) == sorted(episodes)
+        assert all(d != e for e, d in donors.items())
+        assert donors == oracle.derangement(list(reversed(episodes)))      # fixed by the set, not the order
+    with pytest.raises(ValueError, match="at least 2"):
+        oracle.derangement([50])
+
+
+def test_nearest_demo_by_l2_with_ties_to_the_lower_episode():
+    library = {3: np.array([0.0, 0.0]), 1: np.array([1.0, 1.0]), 2: np.array([1.0, 1.0])}
+    assert oracle.nearest_demo(np.array([0.9, 1.2]), library) == 1
+    assert oracle.nearest_demo(np.array([0.1, -0.1]), library) == 3
+    with pytest.raises(ValueError, match="non-empty"):
+        oracle.nearest_demo(np.zeros(2), {})

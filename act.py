@@ -425,8 +425,6 @@ class ACTPolicy(nn.Module):
         if qpos.ndim != 2 or qpos.shape[1] != self.cfg.state_dim:
             raise ValueError(f"qpos must be (B, {self.cfg.state_dim}), got {tuple(qpos.shape)}")
         if current is not None:
-            if self.arm == "act":
-                raise ValueError("arm 'act' trains its current encoders: pass images, not precomputed current tokens")
             tokens, grids = current
             expect = sum(h * w for h, w in grids) + len(self.cfg.tactile)
             if tokens.ndim != 3 or tokens.shape[0] != qpos.shape[0] or tokens.shape[1] != expect:
@@ -450,9 +448,12 @@ class ACTPolicy(nn.Module):
 
         Baseline: with actions the CVAE posterior gives z (training), without them z = 0.
         AFM family: z = 0 always; actions are accepted and ignored, so one training loop serves every arm;
-        `current` (encode_current's tokens and grids) may replace `images`: its encoders are frozen.
+        `current` (encode_current's tokens and grids) may replace `images` where the current encoders are
+        frozen: in the AFM family's training and at evaluation (the baseline's training needs the images).
         """
         self._check(qpos, images, current)
+        if current is not None and self.arm == "act" and actions is not None:
+            raise ValueError("arm 'act' trains its current encoders: pass images, not precomputed current tokens")
         B, dev = qpos.shape[0], qpos.device
         mu = logvar = info = slots = None
         if self.arm == "act":

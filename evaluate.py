@@ -30,12 +30,14 @@ import sys
 import tempfile
 import textwrap
 import time
+import warnings
 from dataclasses import asdict, dataclass, field
 from fractions import Fraction
 from typing import Sequence
 
 import numpy as np
 import torch
+import torch.utils.mkldnn
 from PIL import Image, ImageDraw, ImageFont
 from tqdm import tqdm
 
@@ -762,31 +764,28 @@ def future_inputs(condition: str, reference: EncodedReference | None, p: int) ->
     return {}                                         # baseline: no future; Zero-Train: its own literal zeros
 
 
-def batch_futures(futures: list[dict]) -> dict:
-    """Per-episode `future_inputs` -> one batch: future_streams concatenated row-wise; forced_zero is shared."""
-    if not futures[0] or "forced_zero" in futures[0]:
-        return futures[0]
-    streams = [f["future_streams"] for f in futures]
-    return {"future_streams": {k: torch.cat([s[k] for s in streams]) for k in streams[0]}}
-
-
 MIN_ROWS = 2   # see policy_chunks
 
 
 @torch.no_grad()
 def policy_chunks(policy: act.ACTPolicy, obs: list[dict], stats: dict, futures: list[dict]) -> torch.Tensor:
-    """One batched policy call on E observations with training's preprocessing. -> (E, chunk, 8) normalised.
+    """One policy call on each of E observations with training's preprocessing. -> (E, chunk, 8) normalised.
 
-    A lone row is sent twice: at batch size 1 PyTorch takes its non-oneDNN
-    convolution for most ResNet layers, whose last bits differ, while from 2
-    rows on every row's output is bitwise the same for any batch (checked by
-    tests/test_evaluate.py), so a rollout does not depend on its batch-mates.
+    The current encoders (the ResNet-18s, most of the cost) run once on the
+    whole batch; the transformer runs row by row. Both choices keep a rollout's
+    actions bitwise independent of its batch-mates: from 2 rows on, the
+    convolutions give every row the same bits whatever the batch size (a lone
+    row is sent twice, because at batch 1 PyTorch takes a non-oneDNN
+    convolution whose last bits differ), while the transformer's matrix
+    products do change their last bits with the batch size from about 6 rows
+    on. tests/test_evaluate.py checks both at the cpu preset's dimensions.
     """
     rows = obs + obs[:1] * (MIN_ROWS - len(obs))
-    futures = futures + futures[:1] * (MIN_ROWS - len(futures))
     qpos, images = train.preprocess(np.stack([o["qpos"] for o in rows]),
                                     {n: np.stack([o["images"][n] for o in rows]) for n in policy.cfg.streams}, stats)
-    return policy(qpos, images, **batch_futures(futures))["a_hat"][:len(obs)]
+    tokens, grids = policy.encode_current(images)                                    # (E, M, D)
+    return torch.stack([policy(qpos[i:i + 1], {}, current=(tokens[i:i + 1], grids), **futures[i])["a_hat"][0]
+                        for i in range(len(obs))])
 
 
 @dataclass
@@ -924,6 +923,18 @@ def file_sha12(path: str) -> str:
     return oracle.file_sha256(path)[:12]
 
 
+def inference_policy(policy: act.ACTPolicy) -> act.ACTPolicy:
+    """The policy as workers run it: eval mode, frozen, and its current ResNet-18s' convolution weights
+    reordered once into oneDNN's layout (torch.utils.mkldnn), which PyTorch otherwise redoes on every call:
+    at 64x64 that reorder, not the arithmetic, was most of a small batch's cost. Same arithmetic to ~1e-6."""
+    policy.eval().requires_grad_(False)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", FutureWarning)       # to_mkldnn builds its modules with torch.jit
+        policy.current_cams = torch.utils.mkldnn.to_mkldnn(policy.current_cams)
+        policy.current_tacs = torch.utils.mkldnn.to_mkldnn(policy.current_tacs)
+    return policy
+
+
 def worker_policy(path: str, sha: str) -> tuple[act.ACTPolicy, dict]:
     """The checkpoint's policy in eval mode (no dropout) and its statistics, cached for the next job."""
     cached = _WORKER["policy"]
@@ -934,8 +945,7 @@ def worker_policy(path: str, sha: str) -> tuple[act.ACTPolicy, dict]:
     if hashlib.sha256(data).hexdigest()[:12] != sha:
         raise ValueError(f"{path}: changed while evaluating (sha256 no longer {sha}); rerun evaluate.py")
     ckpt = torch.load(io.BytesIO(data), map_location="cpu", weights_only=False)
-    policy = train.policy_from_checkpoint(ckpt).eval()
-    policy.requires_grad_(False)
+    policy = inference_policy(train.policy_from_checkpoint(ckpt))
     stats = {k: np.asarray(v, np.float32) for k, v in ckpt["norm"].items()}
     _WORKER["policy"] = ((path, sha), policy, stats)
     return policy, stats

@@ -16,6 +16,7 @@ import pytest
 import torch
 from PIL import Image, ImageSequence
 
+import act
 import evaluate as ev
 import oracle
 import sim_tasks
@@ -49,7 +50,8 @@ def load_policy(bench, condition: str):
     """A fresh (uncached) policy of the condition's checkpoint and its statistics."""
     _, _, runs = bench
     ckpt = train.load_checkpoint(ev.checkpoint_path(runs, "smoke", TASK, condition))
-    return train.policy_from_checkpoint(ckpt).eval(), {k: np.asarray(v, np.float32) for k, v in ckpt["norm"].items()}
+    return (ev.inference_policy(train.policy_from_checkpoint(ckpt)),          # as the workers run it
+            {k: np.asarray(v, np.float32) for k, v in ckpt["norm"].items()})
 
 
 def reference(bench, policy, episode: int = 50):
@@ -198,6 +200,22 @@ def test_batched_rollouts_equal_single_rollouts_bitwise(bench, condition):
     assert [b.steps for b in batched] == horizons
     for a, b in zip(single, batched):
         np.testing.assert_array_equal(a.actions, b.actions)
+
+
+def test_policy_rows_do_not_depend_on_their_batch_at_cpu_preset_size():
+    """At the cpu preset's dimensions, where the transformer's matrix products change their last bits with the
+    batch size, each row's chunk is the same bits alone as among eight (the smoke size cannot show this)."""
+    torch.manual_seed(0)
+    preset = train.PRESETS["cpu"]
+    policy = ev.inference_policy(act.ACTPolicy(train.act_config(preset, "lift_can"), "act"))        # as a worker's
+    stats = {"qpos_mean": np.zeros(8, np.float32), "qpos_std": np.ones(8, np.float32)}
+    sizes = {n: preset.image_size for n in policy.cfg.cameras} | {n: preset.tactile_size for n in policy.cfg.tactile}
+    rng = np.random.default_rng(0)
+    obs = [{"qpos": rng.normal(size=8).astype(np.float32),
+            "images": {n: rng.integers(0, 256, (*hw, 3), dtype=np.uint8) for n, hw in sizes.items()}} for _ in range(8)]
+    batched = ev.policy_chunks(policy, obs, stats, [{}] * 8)
+    for i in range(8):
+        assert torch.equal(batched[i], ev.policy_chunks(policy, [obs[i]], stats, [{}])[0]), i
 
 
 def test_jobs_are_grouped_per_condition_and_spread_over_workers():

@@ -440,47 +440,6 @@ def table3(t: Tally, results_dir: str, cfg: TableConfig = TableConfig()) -> Tabl
                  t.footer(results_dir))
 
 
-def provider_chart(t: Tally, results_dir: str, cfg: TableConfig = TableConfig()) -> Image.Image:
-    """Bars beside Fig. 3: average success of AFM and IFM under each provider, Wilson 95 % whiskers."""
-    width, height = cfg.figure_size
-    font = ImageFont.load_default(size=cfg.font_size)
-    small = ImageFont.load_default(size=max(8, cfg.font_size - 5))
-    img = Image.new("RGB", (width, height), "white")
-    draw = ImageDraw.Draw(img)
-    left, right, upper, lower = 70, width - 30, 50, height - 80
-    draw.text((width // 2, 20), "Success by future provider, AFM vs IFM (this project, pybullet)",
-              fill="black", font=font, anchor="mm")
-    for tick in range(0, 101, 20):
-        y = lower - (lower - upper) * tick / 100
-        draw.line([(left, y), (right, y)], fill=(225, 225, 225))
-        draw.text((left - 8, y), f"{tick}%", fill="black", font=font, anchor="rm")
-    draw.line([(left, upper), (left, lower), (right, lower)], fill="black", width=2)
-    slot = (right - left) / len(PROVIDERS)
-    colours = {"oracle": (60, 120, 60), "ifm": (110, 150, 200)}
-    for i, (key, _) in enumerate(provider_rows()):
-        group, base = divmod(i, 2)
-        x0 = left + slot * (group + 0.15 + 0.35 * base)
-        x1 = x0 + slot * 0.33
-        if base == 0:
-            draw.text((left + slot * (group + 0.5), lower + 14), PROVIDERS[group], fill="black", font=small,
-                      anchor="mm")
-        total = t.total(key)
-        if total is None:
-            continue
-        y = lower - (lower - upper) * total[0] / total[1]
-        draw.rectangle([x0, y, x1, lower], fill=colours[split_condition(key)[0]], outline="black")
-        lo, hi = (lower - (lower - upper) * v for v in wilson(*total))
-        mid = (x0 + x1) / 2
-        draw.line([(mid, lo), (mid, hi)], fill="black", width=1)
-        draw.text((mid, hi - 8), percent(*total, 0), fill="black", font=small, anchor="mm")
-    draw.text((right, upper - 10), "green AFM, blue IFM", fill="black", font=small, anchor="rm")
-    footer = t.footer(results_dir)
-    chars_per_line = max(20, int(len(footer) * (width - 20) / max(1.0, draw.textlength(footer, font=small))))
-    for row, text in enumerate(textwrap.wrap(footer, chars_per_line)):
-        draw.text((10, lower + 34 + row * (cfg.font_size - 2)), text, fill=(90, 90, 90), font=small)
-    return img
-
-
 def to_markdown(table: Table) -> str:
     style = {"best": "**{}**", "second": "<ins>{}</ins>", "": "{}"}
     lines = [f"| {' | '.join(table.header)} |", "|" + "---|" * len(table.header)]
@@ -508,24 +467,48 @@ def to_latex(table: Table) -> str:
 # Fig. 3: the AFM-family bar chart, drawn with PIL
 # ---------------------------------------------------------------------------
 
+@dataclass
+class Canvas:
+    """A white figure with its title drawn and the plot box every chart here uses."""
+    img: Image.Image
+    draw: ImageDraw.ImageDraw
+    font: ImageFont.ImageFont
+    small: ImageFont.ImageFont
+    left: int
+    right: int
+    upper: int
+    lower: int
+
+    @classmethod
+    def new(cls, cfg: TableConfig, title: str) -> "Canvas":
+        width, height = cfg.figure_size
+        img = Image.new("RGB", (width, height), "white")
+        c = cls(img, ImageDraw.Draw(img), ImageFont.load_default(size=cfg.font_size),
+                ImageFont.load_default(size=max(8, cfg.font_size - 5)), 70, width - 30, 50, height - 80)
+        c.draw.text((width // 2, 20), title, fill="black", font=c.font, anchor="mm")
+        return c
+
+    def footer(self, text: str, cfg: TableConfig) -> Image.Image:
+        """The provenance footer, wrapped under the plot; returns the finished image."""
+        width = self.img.size[0]
+        chars = max(20, int(len(text) * (width - 20) / max(1.0, self.draw.textlength(text, font=self.small))))
+        for row, line in enumerate(textwrap.wrap(text, chars)):
+            self.draw.text((10, self.lower + 34 + row * (cfg.font_size - 2)), line, fill=(90, 90, 90), font=self.small)
+        return self.img
+
+
 def family_chart(t: Tally, results_dir: str, cfg: TableConfig = TableConfig()) -> Image.Image:
     """Bars: the four AFM-family average success rates; dashed line: the UniVTAC-ACT* average."""
-    width, height = cfg.figure_size
-    font = ImageFont.load_default(size=cfg.font_size)
-    small = ImageFont.load_default(size=max(8, cfg.font_size - 5))
-    img = Image.new("RGB", (width, height), "white")
-    draw = ImageDraw.Draw(img)
+    c = Canvas.new(cfg, "Average success rate within the AFM family (this project, pybullet)")
+    draw, font, small = c.draw, c.font, c.small
     totals = {c: t.total(c) for c in (*FAMILY, BASELINE)}
     rates = {c: 100 * Fraction(*p) if p else None for c, p in totals.items()}
     top = max(10, 10 * math.ceil(1.15 * max((float(r) for r in rates.values() if r is not None), default=0) / 10))
-    left, right, upper, lower = 70, width - 30, 50, height - 80
+    left, right, upper, lower = c.left, c.right, c.upper, c.lower
 
     def y_of(value) -> float:  # percent -> pixel row
         return lower - (lower - upper) * float(value) / top
 
-
-    draw.text((width // 2, 20), "Average success rate within the AFM family (this project, pybullet)",
-              fill="black", font=font, anchor="mm")
     step = 5 if top <= 30 else 10
     for tick in range(0, top + 1, step):
         y = y_of(tick)
@@ -552,12 +535,39 @@ def family_chart(t: Tally, results_dir: str, cfg: TableConfig = TableConfig()) -
             draw.line([(x, y), (min(x + 8, right), y)], fill=(200, 30, 30), width=2)
         label = f"{CONDITIONS[BASELINE]} {percent(*totals[BASELINE], cfg.average_decimals)}"
         draw.text((right, y - 4), label, fill=(200, 30, 30), font=small, anchor="rb")
+    return c.footer(t.footer(results_dir), cfg)
 
-    footer = t.footer(results_dir)
-    chars_per_line = max(20, int(len(footer) * (width - 20) / max(1.0, draw.textlength(footer, font=small))))
-    for row, text in enumerate(textwrap.wrap(footer, chars_per_line)):
-        draw.text((10, lower + 34 + row * (cfg.font_size - 2)), text, fill=(90, 90, 90), font=small)
-    return img
+
+def provider_chart(t: Tally, results_dir: str, cfg: TableConfig = TableConfig()) -> Image.Image:
+    """Bars beside Fig. 3: average success of AFM and IFM under each provider, Wilson 95 % whiskers."""
+    c = Canvas.new(cfg, "Success by future provider, AFM vs IFM (this project, pybullet)")
+    draw, font, small = c.draw, c.font, c.small
+    left, right, upper, lower = c.left, c.right, c.upper, c.lower
+    for tick in range(0, 101, 20):
+        y = lower - (lower - upper) * tick / 100
+        draw.line([(left, y), (right, y)], fill=(225, 225, 225))
+        draw.text((left - 8, y), f"{tick}%", fill="black", font=font, anchor="rm")
+    draw.line([(left, upper), (left, lower), (right, lower)], fill="black", width=2)
+    slot = (right - left) / len(PROVIDERS)
+    colours = {"oracle": (60, 120, 60), "ifm": (110, 150, 200)}
+    for i, (key, _) in enumerate(provider_rows()):
+        group, base = divmod(i, 2)
+        x0 = left + slot * (group + 0.15 + 0.35 * base)
+        x1 = x0 + slot * 0.33
+        if base == 0:
+            draw.text((left + slot * (group + 0.5), lower + 14), PROVIDERS[group], fill="black", font=small,
+                      anchor="mm")
+        total = t.total(key)
+        if total is None:
+            continue
+        y = lower - (lower - upper) * total[0] / total[1]
+        draw.rectangle([x0, y, x1, lower], fill=colours[split_condition(key)[0]], outline="black")
+        lo, hi = (lower - (lower - upper) * v for v in wilson(*total))
+        mid = (x0 + x1) / 2
+        draw.line([(mid, lo), (mid, hi)], fill="black", width=1)
+        draw.text((mid, hi - 8), percent(*total, 0), fill="black", font=small, anchor="mm")
+    draw.text((right, upper - 10), "green AFM, blue IFM", fill="black", font=small, anchor="rm")
+    return c.footer(t.footer(results_dir), cfg)
 
 
 # ---------------------------------------------------------------------------

@@ -89,14 +89,11 @@ def test_param_groups_schedule_and_clipping_follow_the_paper():
     assert before > 100 and after == pytest.approx(1.0, rel=1e-3)
 
 
-def test_resume_after_interruption_matches_an_uninterrupted_run(trained, tmp_path, monkeypatch):
-    data, runs, base = trained
-    for sub in ("full", "cut"):
-        os.makedirs(tmp_path / sub / "smoke" / TASK / "act")
-        os.link(base, tmp_path / sub / "smoke" / TASK / "act" / "final.pt")
+def uninterrupted_and_resumed(arm: str, preset, data: str, root, monkeypatch) -> tuple[str, str]:
+    """final.pt of an uninterrupted run in root/full and of a run killed after its step-2 resume.pt and
+    resumed, in root/cut."""
     quiet = dict(episodes=EPISODES, log=lambda *_: None)
-    full = train.train("ifm", TASK, SMOKE, data, str(tmp_path / "full"), **quiet)
-
+    full = train.train(arm, TASK, preset, data, str(root / "full"), **quiet)
     real_save = train.atomic_save
 
     def save_then_die(obj, path):
@@ -105,9 +102,17 @@ def test_resume_after_interruption_matches_an_uninterrupted_run(trained, tmp_pat
             raise KeyboardInterrupt
     monkeypatch.setattr(train, "atomic_save", save_then_die)
     with pytest.raises(KeyboardInterrupt):
-        train.train("ifm", TASK, SMOKE, data, str(tmp_path / "cut"), **quiet)
+        train.train(arm, TASK, preset, data, str(root / "cut"), **quiet)
     monkeypatch.setattr(train, "atomic_save", real_save)
-    resumed = train.train("ifm", TASK, SMOKE, data, str(tmp_path / "cut"), resume=True, **quiet)
+    return full, train.train(arm, TASK, preset, data, str(root / "cut"), resume=True, **quiet)
+
+
+def test_resume_after_interruption_matches_an_uninterrupted_run(trained, tmp_path, monkeypatch):
+    data, runs, base = trained
+    for sub in ("full", "cut"):
+        os.makedirs(tmp_path / sub / "smoke" / TASK / "act")
+        os.link(base, tmp_path / sub / "smoke" / TASK / "act" / "final.pt")
+    full, resumed = uninterrupted_and_resumed("ifm", SMOKE, data, tmp_path, monkeypatch)
     a, b = torch.load(full, weights_only=False)["model"], torch.load(resumed, weights_only=False)["model"]
     assert a.keys() == b.keys()
     for k in a:
@@ -288,20 +293,8 @@ def test_augmented_baseline_is_deterministic_resumes_exactly_and_evaluates_unshi
     """augment_shift trains the baseline on shifted camera images (another model than without), twice the same;
     a run cut at step 2 and resumed ends bitwise equal; a rollout of it never calls the shift."""
     data, _, plain = trained
-    aug = train.override(SMOKE, ["augment_shift=2"])
-    quiet = dict(episodes=EPISODES, log=lambda *_: None)
-    full = train.train("act", TASK, aug, data, str(tmp_path / "full"), **quiet)
-    real_save = train.atomic_save
-
-    def save_then_die(obj, path):
-        real_save(obj, path)
-        if obj.get("step") == 2 and path.endswith("resume.pt"):
-            raise KeyboardInterrupt
-    monkeypatch.setattr(train, "atomic_save", save_then_die)
-    with pytest.raises(KeyboardInterrupt):
-        train.train("act", TASK, aug, data, str(tmp_path / "cut"), **quiet)
-    monkeypatch.setattr(train, "atomic_save", real_save)
-    resumed = train.train("act", TASK, aug, data, str(tmp_path / "cut"), resume=True, **quiet)
+    full, resumed = uninterrupted_and_resumed("act", train.override(SMOKE, ["augment_shift=2"]), data, tmp_path,
+                                              monkeypatch)
     a, b = torch.load(full, weights_only=False)["model"], torch.load(resumed, weights_only=False)["model"]
     assert all(torch.equal(a[k], b[k]) for k in a)
     c = torch.load(plain, weights_only=False)["model"]

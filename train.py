@@ -122,12 +122,14 @@ class Preset:
 PAPER = Preset()
 PRESETS: dict[str, Preset] = {
     "paper": PAPER,
-    # 2-core laptop: same architecture and protocol; smaller frames, width,
-    # future frames and step budgets (measured in the README's cost table).
+    # 2-core laptop: same protocol; smaller frames and width, smaller step
+    # budgets (measured in the README's cost table), and the baseline recipe
+    # chosen on development episodes (reports/cpu/ablation/): GroupNorm, one
+    # decoder layer, batch 32 x 1800 steps (0.79 s/step, under 40 min a task).
     "cpu": dataclasses.replace(
         PAPER, name="cpu", image_size=(64, 64), tactile_size=(32, 32), hidden=128, ff=512,
-        train_future_encoders=False, act_steps=2000, act_batch=8, act_lr=1e-4, afm_steps=500,
-        micro_batch=16, lr=1e-4, gate_lr=4e-3, diag_every=50, ckpt_every=100),
+        backbone_norm="group", dec_layers=1, train_future_encoders=False, act_steps=1800, act_batch=32,
+        act_lr=1e-4, afm_steps=500, micro_batch=16, lr=1e-4, gate_lr=4e-3, diag_every=50, ckpt_every=100),
     # tests only: seconds per run
     "smoke": dataclasses.replace(
         PAPER, name="smoke", image_size=(32, 32), tactile_size=(32, 32), chunk=10, hidden=32, heads=2,
@@ -142,8 +144,8 @@ WHY = {  # printed beside each deviation when a run starts
     "hidden": "transformer cost on CPU (layers, heads, chunk kept)",
     "ff": "transformer cost on CPU",
     "train_future_encoders": "their backward dominates AFM cost; frozen copies are encoded once per frame",
-    "act_steps": "CPU budget",
-    "act_batch": "CPU budget",
+    "act_steps": "CPU budget: 1800 x 32 = 57.6k samples (the paper's 256k) fit 40 min a task on 2 cores",
+    "act_batch": "CPU budget: 32 trains more samples per second than 8 (dev ablation: 10/30 vs 6/30)",
     "act_lr": "backbones start random here (no pretrained weights offline) and train fewer steps",
     "afm_steps": "CPU budget",
     "micro_batch": "memory only: the effective batch is unchanged",

@@ -35,6 +35,7 @@ import os
 from collections import OrderedDict
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 import torchvision
@@ -98,6 +99,21 @@ class ACTConfig:
     @property
     def streams(self) -> tuple[str, ...]:
         return self.cameras + self.tactile
+
+
+# ---------------------------------------------------------------------------- the input contract
+
+def image_tensor(x: np.ndarray) -> torch.Tensor:
+    """(..., H, W, 3) uint8 -> (..., 3, H, W) float32 in [0, 1]."""
+    return torch.from_numpy(np.ascontiguousarray(x)).movedim(-1, -3).float().div_(255.0)
+
+
+def preprocess(qpos: np.ndarray, images: dict[str, np.ndarray], stats: dict) -> tuple[torch.Tensor, dict]:
+    """The policy's input contract, the one preprocessing of training and evaluation: qpos (B, 8) normalised
+    with the training split's statistics (stored in every checkpoint), images name -> (B, H, W, 3) uint8 to
+    (B, 3, H, W) float in [0, 1] (ImageNorm then applies the ImageNet statistics inside the model)."""
+    q = torch.from_numpy((qpos - stats["qpos_mean"]) / stats["qpos_std"]).float()
+    return q, {n: image_tensor(v) for n, v in images.items()}
 
 
 # ---------------------------------------------------------------------------- encoders

@@ -3,7 +3,7 @@
 `python evaluate.py --task put_shelf --conditions act,zero-train,ifm,forced-zero,oracle --episodes 50-99`
 rolls every condition out on the same episodes with one evaluator: the same
 reset seeds (results/<task>/mapping.json, taken from the data manifest and
-checked before every run), preprocessing (train.preprocess) and normalisation
+checked before every run), preprocessing (act.preprocess) and normalisation
 (the checkpoint's), temporal aggregation, horizon, early stop on success and
 camera contract. The conditions differ only in the checkpoint they load and
 in what the future memory is given (`future_inputs`).
@@ -44,6 +44,7 @@ from tqdm import tqdm
 import act
 import oracle
 import sim_tasks
+import storage
 import train
 
 # Condition keys (CLI) -> Table 1 column names, in the paper's column order (Sec. IV-C).
@@ -574,20 +575,6 @@ def provider_chart(t: Tally, results_dir: str, cfg: TableConfig = TableConfig())
 # Writing every output
 # ---------------------------------------------------------------------------
 
-def write_atomic(path: str, data: bytes) -> None:
-    folder = os.path.dirname(path) or "."
-    os.makedirs(folder, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=folder, prefix=".tmp_", suffix=os.path.basename(path))
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-        os.chmod(tmp, 0o644)  # mkstemp makes 0600; outputs are meant to be shared
-        os.replace(tmp, path)
-    except BaseException:
-        os.unlink(tmp)
-        raise
-
-
 def write_tables(results_dir: str, tasks: Sequence[str] = tuple(TASK_NAMES),
                  cfg: TableConfig = TableConfig()) -> list[str]:
     """Regenerate table1.{md,tex}, table2.{md,tex}, pairs.{md,tex} and fig3_family.png in results_dir, and
@@ -610,7 +597,7 @@ def write_tables(results_dir: str, tasks: Sequence[str] = tuple(TASK_NAMES),
     paths = []
     for name, data in outputs.items():
         path = os.path.join(results_dir, name)
-        write_atomic(path, data)
+        storage.atomic_write_bytes(path, data)
         paths.append(path)
     return paths
 
@@ -631,11 +618,11 @@ def rows_digest(rows: dict[int, int]) -> str:
 def manifest_seeds(data_dir: str, task: str, episodes: Sequence[int], preset: str) -> dict[int, int]:
     """episode -> reset seed of the verified demos the manifest lists (Sec. IV-A: the eval oracle of
     episode e is the demo recorded from e's own initialisation, so its seed IS the episode's reset)."""
-    manifest = oracle.load_manifest(data_dir, task)
+    manifest = storage.load_manifest(data_dir, task)
     rows = {e: manifest["episodes"].get(str(e)) or {} for e in episodes}
-    missing = [e for e, row in rows.items() if not (row.get("success") is True and row.get("verified") is True)]
+    missing = [e for e, row in rows.items() if not storage.is_verified(row)]
     if missing:
-        raise ValueError(f"{oracle.manifest_path(data_dir, task)}: no verified demo for evaluation episode(s) "
+        raise ValueError(f"{storage.manifest_path(data_dir, task)}: no verified demo for evaluation episode(s) "
                          f"{compact(missing)}; record them with `python sim_tasks.py --task {task} --episodes {compact(missing)} "
                          f"--preset {preset} --out {data_dir}`")
     return {e: int(row["seed"]) for e, row in rows.items()}
@@ -689,21 +676,21 @@ def check_mapping(results_dir: str, data_dir: str, task: str, episodes: Sequence
         mapping = {"task": task, "episodes": {str(e): s for e, s in sorted(rows.items())},
                    "manifest_sha256": manifest_digest(data_dir, task), "sha256": rows_digest(rows),
                    **({"providers": stored["providers"]} if "providers" in stored else {})}
-        write_atomic(path, (json.dumps(mapping, indent=1) + "\n").encode())
+        storage.atomic_write_bytes(path, (json.dumps(mapping, indent=1) + "\n").encode())
     return {"episodes": rows, "sha256": rows_digest(rows)}
 
 
 def manifest_digest(data_dir: str, task: str) -> str:
-    return oracle.file_sha256(oracle.manifest_path(data_dir, task))
+    return storage.file_sha256(storage.manifest_path(data_dir, task))
 
 
 def check_sim(data_dir: str, task: str, sim: sim_tasks.SimConfig) -> dict:
     """The manifest must have been recorded with the SimConfig and predicate the rollouts use (SPEC section 9)."""
-    manifest = oracle.load_manifest(data_dir, task)
+    manifest = storage.load_manifest(data_dir, task)
     predicate = sim_tasks.get_task(task).predicate_version
     for key, want in (("sim_config", sim.to_dict()), ("predicate_version", predicate)):
         if manifest.get(key) != want:
-            raise ValueError(f"{oracle.manifest_path(data_dir, task)}: demos recorded with a different {key} than "
+            raise ValueError(f"{storage.manifest_path(data_dir, task)}: demos recorded with a different {key} than "
                              "this evaluation uses; evaluate with the --preset they were recorded for, or "
                              "re-record them")
     return manifest
@@ -751,7 +738,7 @@ class EncodedReference:
     @classmethod
     @torch.no_grad()
     def encode(cls, policy: act.ACTPolicy, reference: oracle.ReferenceTrajectory) -> "EncodedReference":
-        frames = {n: train.image_tensor(np.array(reference.frames[n]))[None]   # a writable copy of the read-only frames
+        frames = {n: act.image_tensor(np.array(reference.frames[n]))[None]   # a writable copy of the read-only frames
                   for n in policy.future.encoders.stream_names}
         encoded = policy.future.encode_frames(frames)                       # (1, T, D) each
         return cls(reference, {m: x[0] for m, x in encoded.items()})
@@ -791,7 +778,7 @@ def policy_chunks(policy: act.ACTPolicy, obs: list[dict], stats: dict, futures: 
     on. tests/test_evaluate.py checks both at the cpu preset's dimensions.
     """
     rows = obs + obs[:1] * (MIN_ROWS - len(obs))
-    qpos, images = train.preprocess(np.stack([o["qpos"] for o in rows]),
+    qpos, images = act.preprocess(np.stack([o["qpos"] for o in rows]),
                                     {n: np.stack([o["images"][n] for o in rows]) for n in policy.cfg.streams}, stats)
     tokens, grids = policy.encode_current(images)                                    # (E, M, D)
     return torch.stack([policy(qpos[i:i + 1], {}, current=(tokens[i:i + 1], grids), **futures[i])["a_hat"][0]
@@ -871,7 +858,7 @@ def write_gif(path: str, frames: list[dict[str, np.ndarray]], cameras: Sequence[
     tiles = [gif_frame(f, cameras, scale) for f in frames]
     out = io.BytesIO()
     tiles[0].save(out, format="GIF", save_all=True, append_images=tiles[1:], duration=int(1000 / control_hz), loop=0)
-    write_atomic(path, out.getvalue())
+    storage.atomic_write_bytes(path, out.getvalue())
 
 
 def reference_strip(reference: oracle.ReferenceTrajectory, cameras: Sequence[str], scale: int = 3,
@@ -892,10 +879,11 @@ def write_reference_strip(path: str, data_dir: str, task: str, episode: int, pre
     """Fig. 2 from a verified demo of `data_dir` (the oracle's own pairing checks apply)."""
     seed = manifest_seeds(data_dir, task, [episode], preset)[episode]
     cameras = tuple(sim_tasks.get_task(task).cameras)
-    reference = oracle.load_reference(data_dir, task, episode, seed, cameras=cameras)
+    reference = oracle.load_reference(data_dir, task, episode, seed,
+                                      oracle.OracleConfig(n_future=train.PRESETS[preset].afm.n_future), cameras)
     out = io.BytesIO()
     reference_strip(reference, cameras).save(out, format="PNG")
-    write_atomic(path, out.getvalue())
+    storage.atomic_write_bytes(path, out.getvalue())
 
 
 # ---------------------------------------------------------------------------
@@ -930,7 +918,7 @@ def init_worker() -> None:
 
 
 def file_sha12(path: str) -> str:
-    return oracle.file_sha256(path)[:12]
+    return storage.file_sha256(path)[:12]
 
 
 def inference_policy(policy: act.ACTPolicy) -> act.ACTPolicy:
@@ -971,7 +959,7 @@ def worker_envs(task: str, sim: dict, count: int) -> list[sim_tasks.Env]:
 @torch.no_grad()
 def first_frame_feature(policy: act.ACTPolicy, images: dict[str, np.ndarray]) -> np.ndarray:
     """The frozen future encoder's vision feature ('H', Eq. 3) of one frame: name -> (H, W, 3). -> (D,)"""
-    frames = {n: train.image_tensor(np.array(images[n]))[None, None] for n in policy.future.encoders.stream_names}
+    frames = {n: act.image_tensor(np.array(images[n]))[None, None] for n in policy.future.encoders.stream_names}
     return policy.future.encode_frames(frames)["H"][0, 0].numpy()
 
 
@@ -1072,7 +1060,7 @@ def plan_future(condition: str, task: str, episodes: Sequence[int], train_episod
     if base not in ORACLE_CONDITIONS:
         return {e: None for e in episodes}
     if provider == "retrieval":
-        manifest = oracle.load_manifest(cfg.data, task)["episodes"]
+        manifest = storage.load_manifest(cfg.data, task)["episodes"]
         library = [(e, manifest[str(e)]["seed"]) for e in train_episodes]
         return {e: {"provider": provider, "library": library} for e in episodes}
     if provider in ("oracle", "tactile-shift"):
@@ -1099,7 +1087,7 @@ def record_plans(results_dir: str, task: str, provider: str, plans: dict[int, di
                              f"{plan} (another --tactile-shift?); use the same settings or another --results")
     if any(str(e) not in stored for e in plans):
         stored.update({str(e): plan for e, plan in sorted(plans.items())})
-        write_atomic(path, (json.dumps(mapping, indent=1) + "\n").encode())
+        storage.atomic_write_bytes(path, (json.dumps(mapping, indent=1) + "\n").encode())
 
 
 def plan_task(task: str, conditions: Sequence[str], episodes: Sequence[int], cfg: EvalConfig) -> list[Job]:
@@ -1108,7 +1096,7 @@ def plan_task(task: str, conditions: Sequence[str], episodes: Sequence[int], cfg
     sim = train.sim_config(preset)
     check_sim(cfg.data, task, sim)
     mapping = check_mapping(cfg.results, cfg.data, task, episodes, cfg.preset)
-    manifest = oracle.load_manifest(cfg.data, task)
+    manifest = storage.load_manifest(cfg.data, task)
     horizon = min(sim_tasks.get_task(task).horizon, cfg.max_calls or sim_tasks.get_task(task).horizon)
     jobs = []
     for condition in conditions:
@@ -1308,7 +1296,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         evaluate(tasks, conditions, episodes, cfg, split=args.split)
         print(open(os.path.join(results, "table1.md")).read())
     except (ValueError, FileNotFoundError) as err:
-        print(f"evaluate.py: {err}", file=sys.stderr)
+        print(f"error: {err}", file=sys.stderr)
         return 2
     return 0
 

@@ -16,33 +16,22 @@ sees only its images. Three pieces, each readable against one paragraph:
 """
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 from dataclasses import dataclass
 from types import MappingProxyType
 from typing import Mapping, Sequence
 
-import h5py
 import numpy as np
+
+import storage
 
 TACTILE_STREAMS = ("tac_left", "tac_right")
 
 
-def record_hint(task: str, episodes: str = "E", preset: str | None = None, sim_config: dict | None = None) -> str:
-    """The fix every refusal ends with: re-run the recorder for what is missing, at the image sizes of the
-    preset or, without one, of the manifest's recorded sim_config (the recorder's defaults are the cpu preset's)."""
-    flags = f" --preset {preset}" if preset else ""
-    if not preset and sim_config and "image_size" in sim_config:
-        tac = sim_config.get("tactile")
-        flags = " --image-size {} {}".format(*sim_config["image_size"])
-        flags += " --tactile-size {} {}".format(*tac["size"]) if isinstance(tac, dict) and "size" in tac else ""
-    return f"record it with `python sim_tasks.py --task {task} --episodes {episodes}{flags} --out DATA`"
-
-
 @dataclass(frozen=True)
 class OracleConfig:
-    n_future: int = 100   # N: at most this many future frames per stream (Sec. III-A)
+    n_future: int         # N: at most this many future frames per stream; the model's afm.AFMConfig.n_future
     frame_every: int = 2  # policy calls per stored demo frame: the 2 of Eq. 2
 
     def __post_init__(self) -> None:
@@ -82,8 +71,7 @@ def phase(indices: np.ndarray, tau_ref: int, T: int) -> np.ndarray:
     return ((indices - tau_ref) / max(1, T - 1 - tau_ref)).astype(np.float32)
 
 
-def sample_window(tau_ref: int, T: int, cfg: OracleConfig = OracleConfig()
-                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def sample_window(tau_ref: int, T: int, cfg: OracleConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Eq. 1 in the fixed-size form a batch needs: (indices (N,) int64, phase (N,) float32, mask (N,) bool).
 
     Padding repeats the last valid sample (index and phase), so gathering frames
@@ -97,7 +85,7 @@ def sample_window(tau_ref: int, T: int, cfg: OracleConfig = OracleConfig()
     return np.pad(idx, (0, pad), mode="edge"), np.pad(phi, (0, pad), mode="edge"), mask
 
 
-def rollout_tau_ref(p: int, T: int, cfg: OracleConfig = OracleConfig()) -> int:
+def rollout_tau_ref(p: int, T: int, cfg: OracleConfig) -> int:
     """Eq. 2: tau_ref = min(floor(p / 2), T - 1); demos store one frame every 2 policy calls."""
     if p < 0:
         raise ValueError(f"oracle: policy-call index p={p} must be >= 0")
@@ -119,7 +107,7 @@ class ReferenceTrajectory:
     embeddings by `indices_at(p)`; `window(p)` gathers the images themselves.
     """
     frames: Mapping[str, np.ndarray]
-    cfg: OracleConfig = OracleConfig()
+    cfg: OracleConfig
 
     @property
     def streams(self) -> tuple[str, ...]:
@@ -147,46 +135,16 @@ class ReferenceTrajectory:
 # Pairing an evaluation episode with its verified demo
 # ---------------------------------------------------------------------------
 
-def manifest_path(data_dir: str, task: str) -> str:
-    return os.path.join(data_dir, task, "manifest.json")
-
-
-def load_manifest(data_dir: str, task: str) -> dict:
-    """Read and sanity-check data/<task>/manifest.json (format in CONTRACT.md)."""
-    path = manifest_path(data_dir, task)
-    if not os.path.isfile(path):
-        raise FileNotFoundError(f"{path}: no manifest for task {task!r}; " + record_hint(task))
-    try:
-        with open(path) as f:
-            manifest = json.load(f)
-    except ValueError as err:  # JSONDecodeError and UnicodeDecodeError
-        raise ValueError(f"{path}: not valid JSON ({err}); delete it and " + record_hint(task)) from None
-    if not isinstance(manifest, dict) or not isinstance(manifest.get("episodes"), dict):
-        raise ValueError(f"{path}: no 'episodes' table; delete it and " + record_hint(task))
-    if manifest.get("task") != task:
-        raise ValueError(f"{path}: manifest is for task {manifest.get('task')!r}, not {task!r}; "
-                         "point --data at the right folder")
-    return manifest
-
-
-def file_sha256(path: str) -> str:
-    digest = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
-
-
 def demo_entry(manifest: dict, path: str, task: str, episode: int, seed: int) -> dict:
     """The manifest row of `episode`, refused unless it is a verified success recorded from `seed`."""
     entry = manifest["episodes"].get(str(episode))
-    redo = record_hint(task, str(episode), sim_config=manifest.get("sim_config"))
+    redo = storage.record_hint(task, str(episode), sim_config=manifest.get("sim_config"))
     if entry is None:
         raise ValueError(f"{path}: no demo for episode {episode}; " + redo)
     if entry.get("seed") != seed:
         raise ValueError(f"{path}: episode {episode} was recorded from reset seed {entry.get('seed')}, "
                          f"not {seed}; evaluate with the manifest's mapping or re-record the demo")
-    if entry.get("success") is not True or entry.get("verified") is not True:
+    if not storage.is_verified(entry):
         raise ValueError(f"{path}: the demo of episode {episode} is not a replay-verified success "
                          f"(success={entry.get('success')}, verified={entry.get('verified')}); " + redo)
     return entry
@@ -199,41 +157,34 @@ def read_streams(path: str, task: str, episode: int, seed: int, cameras: Sequenc
     The file's attributes are checked here (task, episode, seed, success,
     frame_every for Eq. 2) and then dropped: only image arrays are returned.
     """
-    try:
-        with h5py.File(path, "r") as f:
-            expected = {"task": task, "episode": episode, "seed": seed, "success": True,
-                        "frame_every": cfg.frame_every}
-            for key, want in expected.items():
-                got = f.attrs.get(key)
-                got = got.item() if isinstance(got, np.generic) else got
-                if got is None or got != want:
-                    raise ValueError(f"{path}: attribute {key}={got!r}, but its manifest row needs {want!r}; "
-                                     "re-record the demo")
-            if cameras is None:
-                cameras = json.loads(f.attrs.get("cameras", "[]"))
-            if not cameras:
-                raise ValueError(f"{path}: no camera list (attribute 'cameras'); pass cameras= or re-record it")
-            group = f.get("observations/images")
-            streams = {}
-            for name in (*cameras, *TACTILE_STREAMS):
-                if group is None or name not in group:
-                    raise ValueError(f"{path}: missing observations/images/{name}; re-record the demo")
-                frames = group[name][()]
-                if frames.dtype != np.uint8 or frames.ndim != 4 or frames.shape[-1] != 3 or len(frames) == 0:
-                    raise ValueError(f"{path}: observations/images/{name} is {frames.dtype} {frames.shape}, "
-                                     "expected (T,H,W,3) uint8; re-record the demo")
-                frames.flags.writeable = False
-                streams[name] = frames
-    except OSError as err:
-        raise ValueError(f"{path}: unreadable or truncated HDF5 ({str(err).splitlines()[0]}); "
-                         "delete it and re-record the demo") from None
+    episode_file = storage.read_episode(path, arrays=False)
+    expected = {"task": task, "episode": episode, "seed": seed, "success": True, "frame_every": cfg.frame_every}
+    for key, want in expected.items():
+        got = episode_file["attrs"].get(key)
+        if got is None or got != want:
+            raise ValueError(f"{path}: attribute {key}={got!r}, but its manifest row needs {want!r}; "
+                             "re-record the demo")
+    if cameras is None:
+        cameras = json.loads(episode_file["attrs"].get("cameras", "[]"))
+    if not cameras:
+        raise ValueError(f"{path}: no camera list (attribute 'cameras'); pass cameras= or re-record it")
+    streams = {}
+    for name in (*cameras, *TACTILE_STREAMS):
+        frames = episode_file["images"].get(name)
+        if frames is None:
+            raise ValueError(f"{path}: missing observations/images/{name}; re-record the demo")
+        if frames.dtype != np.uint8 or frames.ndim != 4 or frames.shape[-1] != 3 or len(frames) == 0:
+            raise ValueError(f"{path}: observations/images/{name} is {frames.dtype} {frames.shape}, "
+                             "expected (T,H,W,3) uint8; re-record the demo")
+        frames.flags.writeable = False
+        streams[name] = frames
     lengths = {name: len(x) for name, x in streams.items()}
     if len(set(lengths.values())) != 1:
         raise ValueError(f"{path}: image streams have different frame counts {lengths}; re-record the demo")
     return streams
 
 
-def load_reference(data_dir: str, task: str, episode: int, seed: int, cfg: OracleConfig = OracleConfig(),
+def load_reference(data_dir: str, task: str, episode: int, seed: int, cfg: OracleConfig,
                    cameras: Sequence[str] | None = None) -> ReferenceTrajectory:
     """The oracle for evaluation episode `episode` reset from `seed`: its own verified demo.
 
@@ -242,14 +193,14 @@ def load_reference(data_dir: str, task: str, episode: int, seed: int, cfg: Oracl
     (`cameras`, default the file's camera list, plus tac_left/tac_right) with
     the manifest's frame count. Anything else is refused with a one-line error.
     """
-    manifest = load_manifest(data_dir, task)
-    mpath = manifest_path(data_dir, task)
+    manifest = storage.load_manifest(data_dir, task)
+    mpath = storage.manifest_path(data_dir, task)
     entry = demo_entry(manifest, mpath, task, episode, seed)
-    path = os.path.join(data_dir, task, entry.get("file", f"episode_{episode}.hdf5"))
+    path = storage.episode_path(data_dir, task, episode, entry)
     if not os.path.isfile(path):
         raise FileNotFoundError(f"{path}: demo of episode {episode} listed in {mpath} is missing; "
-                                + record_hint(task, str(episode), sim_config=manifest.get("sim_config")))
-    if file_sha256(path) != entry.get("sha256"):
+                                + storage.record_hint(task, str(episode), sim_config=manifest.get("sim_config")))
+    if storage.file_sha256(path) != entry.get("sha256"):
         raise ValueError(f"{path}: sha256 differs from {mpath} (file changed or truncated); "
                          "delete it and re-record the demo")
     streams = read_streams(path, task, episode, seed, cameras, cfg)

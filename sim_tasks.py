@@ -17,9 +17,11 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import fcntl
 import hashlib
 import json
 import math
+import multiprocessing as mp
 import os
 import re
 import sys
@@ -31,8 +33,10 @@ from typing import Any, Callable, Iterator
 import numpy as np
 import pybullet as p
 import pybullet_data
+from PIL import Image
+from tqdm import tqdm
 
-import oracle
+import storage
 import tactile
 
 PANDA_ARM_JOINTS = tuple(range(7))   # revolute joints 0-6
@@ -67,10 +71,7 @@ def cached_text_file(text: str, stem: str, suffix: str) -> str:
     digest = hashlib.sha1(text.encode()).hexdigest()[:12]
     out = os.path.join(tempfile.gettempdir(), f"{stem}_{digest}{suffix}")
     if not os.path.exists(out):
-        tmp = out + f".{os.getpid()}.tmp"
-        with open(tmp, "w") as f:
-            f.write(text)
-        os.replace(tmp, out)
+        storage.atomic_write_bytes(out, text.encode())
     return out
 
 
@@ -94,6 +95,19 @@ def load_panda(client: int, base_pos=(0.0, 0.0, 0.0), lowpoly: bool = True) -> i
         # no contact (the right image stayed blank in 33 of 109 held calls)
         p.changeDynamics(robot, link, lateralFriction=PANDA_FINGER_FRICTION, frictionAnchor=True,
                          contactProcessingThreshold=0.0, physicsClientId=client)
+    return robot
+
+
+def panda_rig(client: int, opening: float = 0.06) -> int:
+    """tactile.py's rig (`tactile.Rig`): the low-poly Panda in tactile.RIG_ARM_POSE, joints held by their
+    motors, fingers at `opening` (m, both together)."""
+    robot = load_panda(client, lowpoly=True)
+    for j, q in zip(PANDA_ARM_JOINTS, tactile.RIG_ARM_POSE):
+        p.resetJointState(robot, j, q, physicsClientId=client)
+        p.setJointMotorControl2(robot, j, p.POSITION_CONTROL, q, force=87, physicsClientId=client)
+    for j in PANDA_FINGER_JOINTS:
+        p.resetJointState(robot, j, opening / 2, physicsClientId=client)
+        p.setJointMotorControl2(robot, j, p.POSITION_CONTROL, opening / 2, force=20, physicsClientId=client)
     return robot
 
 
@@ -152,6 +166,15 @@ class SimConfig:
         elif isinstance(t, list):
             d["tactile"] = tuple(t)
         return cls(**d)
+
+
+# (camera (H, W), tactile (H, W)) of each of train.py's presets, defined here so the recorder's --preset and the
+# presets read one table. paper: UniVTAC renders 320x240 RGB, tactile fed at 256x256; cpu and smoke: CPU cost.
+PRESET_SIZES: dict[str, tuple[tuple[int, int], tuple[int, int]]] = {
+    "paper": ((240, 320), (256, 256)),
+    "cpu": ((64, 64), (32, 32)),
+    "smoke": ((32, 32), (32, 32)),
+}
 
 
 # ----------------------------------------------------------------------------- task registry
@@ -1456,83 +1479,13 @@ def episode_seed(episode: int, attempt: int) -> int:
     return int(episode) + 1_000_000 * int(attempt)
 
 
-def atomic_write(path: str, write: Callable[[str], None]) -> None:
-    """write(tmp) into a temp file beside `path`, then rename: readers never see half a file."""
-    folder = os.path.dirname(os.path.abspath(path))
-    os.makedirs(folder, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=folder, prefix=os.path.basename(path) + ".", suffix=".tmp")
-    os.close(fd)
-    try:
-        write(tmp)
-        os.chmod(tmp, 0o644)                      # mkstemp makes 0600; demos are meant to be shared
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-
-
-def untimed_hdf5(path: str):
-    """A new HDF5 file (h5py.File) whose root records no creation/modification times.
-
-    HDF5 stamps every object's header with times by default, so re-recording
-    the same demo would change its sha256 and make training and evaluation
-    refuse good checkpoints. Datasets take track_times=False; the root and the
-    groups need it on their creation property lists (`untimed_group`).
-    """
-    import h5py
-    fcpl = h5py.h5p.create(h5py.h5p.FILE_CREATE)
-    fcpl.set_obj_track_times(False)
-    order = h5py.h5p.CRT_ORDER_TRACKED | h5py.h5p.CRT_ORDER_INDEXED     # as h5py's track_order=True
-    fcpl.set_link_creation_order(order)
-    fcpl.set_attr_creation_order(order)
-    return h5py.File(h5py.h5f.create(path.encode(), h5py.h5f.ACC_TRUNC, fcpl=fcpl))
-
-
-def untimed_group(parent, name: str):
-    """parent.create_group(name) without creation/modification times (see untimed_hdf5)."""
-    import h5py
-    gcpl = h5py.h5p.create(h5py.h5p.GROUP_CREATE)
-    gcpl.set_obj_track_times(False)
-    return h5py.Group(h5py.h5g.create(parent.id, name.encode(), gcpl=gcpl))
-
-
 def write_episode(path: str, ep: Episode, episode: int, sim: SimConfig, task: Task) -> None:
-    """The ACT/UniVTAC layout of SPEC section 5 plus the attributes the oracle and audits check.
-
-    Byte-identical content gives a byte-identical file (no timestamps anywhere).
-    """
-    def write(tmp: str) -> None:
-        with untimed_hdf5(tmp) as f:
-            obs = untimed_group(f, "observations")
-            obs.create_dataset("qpos", data=ep.qpos, track_times=False)
-            images = untimed_group(obs, "images")
-            for name, frames in ep.images.items():
-                images.create_dataset(name, data=frames, chunks=(1, *frames.shape[1:]), compression="gzip",
-                                      compression_opts=4, track_times=False)
-            f.create_dataset("action", data=ep.action, track_times=False)
-            f.create_dataset("action_calls", data=ep.action_calls, track_times=False)
-            attrs = dict(task=task.name, episode=int(episode), seed=ep.seed, success=bool(ep.success),
-                         predicate_version=task.predicate_version, physics_hz=sim.physics_hz,
-                         control_hz=sim.control_hz, frame_every=sim.frame_every, cameras=json.dumps(list(task.cameras)),
-                         sim_config=json.dumps(sim.to_dict()), num_calls=len(ep.action_calls))
-            for k, v in attrs.items():
-                f.attrs[k] = v
-    atomic_write(path, write)
-
-
-def load_episode(path: str) -> dict:
-    """Read an episode file back (tests, replay checks); one-line errors for missing or truncated files."""
-    import h5py
-    if not os.path.isfile(path):
-        raise FileNotFoundError(f"{path}: no such episode file; record it with `python sim_tasks.py --task TASK --episodes E`")
-    try:
-        with h5py.File(path, "r") as f:
-            out = {"qpos": f["observations/qpos"][()], "action": f["action"][()], "action_calls": f["action_calls"][()],
-                   "images": {k: v[()] for k, v in f["observations/images"].items()}, "attrs": dict(f.attrs)}
-    except (OSError, KeyError) as err:
-        raise ValueError(f"{path}: unreadable or truncated episode HDF5 ({str(err).splitlines()[0]}); "
-                         "delete it and rerun the recorder") from None
-    return out
+    """The demo format's file (`storage.write_episode`) with the attributes the oracle and audits check."""
+    attrs = dict(task=task.name, episode=int(episode), seed=ep.seed, success=bool(ep.success),
+                 predicate_version=task.predicate_version, physics_hz=sim.physics_hz,
+                 control_hz=sim.control_hz, frame_every=sim.frame_every, cameras=json.dumps(list(task.cameras)),
+                 sim_config=json.dumps(sim.to_dict()), num_calls=len(ep.action_calls))
+    storage.write_episode(path, ep.qpos, ep.images, ep.action, ep.action_calls, attrs)
 
 
 # ----------------------------------------------------------------------------- recorder
@@ -1564,10 +1517,10 @@ def record_episode(task: str, episode: int, out_dir: str, sim: SimConfig, max_at
         row["attempts"] = attempt + 1
         if ep.success and verify(task, sim, ep):
             first_try = attempt == 0
-            path = os.path.join(out_dir, task, f"episode_{episode}.hdf5")
+            path = storage.episode_path(out_dir, task, episode)
             write_episode(path, ep, episode, sim, env.task)
             row.update(seed=ep.seed, frames=len(ep.qpos), calls=len(ep.action_calls), success=True, verified=True,
-                       sha256=oracle.file_sha256(path), file=os.path.basename(path))
+                       sha256=storage.file_sha256(path), file=os.path.basename(path))
             break
     return {"episode": episode, "row": row, "first_try": first_try, "seconds": time.perf_counter() - t0}
 
@@ -1576,34 +1529,19 @@ def _record_job(args):
     return record_episode(*args)
 
 
-def manifest_file(out_dir: str, task: str) -> str:
-    return os.path.join(out_dir, task, "manifest.json")
-
-
 def read_manifest(out_dir: str, task: str, sim: SimConfig) -> dict:
-    """The task's manifest (new if none); refuses one recorded with another configuration."""
-    path = manifest_file(out_dir, task)
+    """The recorder's manifest of the task (new if none); refuses one recorded with another configuration."""
+    path = storage.manifest_path(out_dir, task)
     fresh = {"task": task, "predicate_version": get_task(task).predicate_version, "sim_config": sim.to_dict(),
              "episodes": {}}
     if not os.path.exists(path):
         return fresh
-    try:
-        with open(path) as f:
-            m = json.load(f)
-    except (OSError, json.JSONDecodeError) as err:
-        raise ValueError(f"{path}: unreadable manifest ({err}); delete it (and its episodes) and rerun") from None
+    m = storage.load_manifest(out_dir, task)
     for key in ("task", "predicate_version", "sim_config"):
         if m.get(key) != fresh[key]:
             raise ValueError(f"{path}: recorded with {key}={m.get(key)!r}, this run has {fresh[key]!r}; "
                              "use another --out or delete that folder")
     return m
-
-
-def write_manifest(out_dir: str, manifest: dict) -> None:
-    def write(tmp):
-        with open(tmp, "w") as f:
-            json.dump(manifest, f, indent=1, sort_keys=True)
-    atomic_write(manifest_file(out_dir, manifest["task"]), write)
 
 
 def is_finished(out_dir: str, task: str, row: dict | None) -> bool:
@@ -1613,20 +1551,19 @@ def is_finished(out_dir: str, task: str, row: dict | None) -> bool:
     file even when someone rewrote the row's sha256 to match it; only the
     shapes are read, not the images.
     """
-    import h5py
-    if not row or not (row.get("success") and row.get("verified")):
+    if not storage.is_verified(row):
         return False
-    path = os.path.join(out_dir, task, row.get("file", ""))
-    if not (os.path.isfile(path) and oracle.file_sha256(path) == row.get("sha256")):
+    path = storage.episode_path(out_dir, task, -1, row)
+    if not (os.path.isfile(path) and storage.file_sha256(path) == row.get("sha256")):
         return False
     try:
-        with h5py.File(path, "r") as f:
-            return f["observations/qpos"].shape[0] == row.get("frames") and f["action_calls"].shape[0] == row.get("calls")
-    except (OSError, KeyError):
+        shape = storage.read_episode(path, streams=(), arrays=False)
+    except ValueError:
         return False
+    return shape["frames"] == row.get("frames") and shape["calls"] == row.get("calls")
 
 
-STALE_TEMP = re.compile(r"(episode_\d+\.hdf5|manifest\.json)\.[^.]+\.tmp")   # atomic_write's temp names
+STALE_TEMP = re.compile(r"(episode_\d+\.hdf5|manifest\.json)\.[^.]+\.tmp")   # storage.atomic_write's temp names
 
 
 def remove_stale_temp_files(out_dir: str, task: str, log=print) -> None:
@@ -1642,7 +1579,6 @@ def remove_stale_temp_files(out_dir: str, task: str, log=print) -> None:
 
 def recorder_lock(out_dir: str, task: str):
     """An exclusive lock on data/<task>/.record.lock for one recorder at a time (the open file; closing it releases)."""
-    import fcntl
     folder = os.path.join(out_dir, task)
     os.makedirs(folder, exist_ok=True)
     handle = open(os.path.join(folder, ".record.lock"), "w")
@@ -1661,8 +1597,6 @@ def record(task: str, episodes: list[int], out_dir: str, sim: SimConfig, workers
 
 
 def _record(task: str, episodes: list[int], out_dir: str, sim: SimConfig, workers: int) -> dict:
-    import multiprocessing as mp
-    from tqdm import tqdm
     manifest = read_manifest(out_dir, task, sim)
     remove_stale_temp_files(out_dir, task)
     todo = [e for e in episodes if not is_finished(out_dir, task, manifest["episodes"].get(str(e)))]
@@ -1676,7 +1610,7 @@ def _record(task: str, episodes: list[int], out_dir: str, sim: SimConfig, worker
         results = pool.imap_unordered(_record_job, jobs) if pool else map(_record_job, jobs)
         for res in results:
             manifest["episodes"][str(res["episode"])] = res["row"]
-            write_manifest(out_dir, manifest)
+            storage.write_manifest(out_dir, manifest)
             stats["recorded"] += 1
             stats["first_try"] += int(res["first_try"])
             stats["seconds"].append(res["seconds"])
@@ -1716,7 +1650,6 @@ def parse_episodes(text: str) -> list[int]:
 
 def write_gif(task: str, episode: int, path: str, sim: SimConfig) -> Episode:
     """Animated GIF of the expert: head camera beside the two tactile views, one frame per stored frame."""
-    from PIL import Image
     with make_env(task, sim) as env:
         ep = run_expert(env, episode_seed(episode, 0), render=True)
     h = ep.images["cam_high"].shape[1]
@@ -1734,18 +1667,17 @@ def write_gif(task: str, episode: int, path: str, sim: SimConfig) -> Episode:
 
     frames = [tile(t) for t in range(len(ep.qpos))]
     ms = int(1000 * sim.frame_every / sim.control_hz)
-    atomic_write(path, lambda tmp: frames[0].save(tmp, format="GIF", save_all=True, append_images=frames[1:],
+    storage.atomic_write(path, lambda tmp: frames[0].save(tmp, format="GIF", save_all=True, append_images=frames[1:],
                                                   duration=ms, loop=0))
     return ep
 
 
 def sim_from_args(args) -> SimConfig:
     if args.preset:
-        import train
-        if args.preset not in train.PRESETS:
-            raise ValueError(f"--preset {args.preset!r}: valid presets are {', '.join(train.PRESETS)}")
-        pre = train.PRESETS[args.preset]
-        return SimConfig(image_size=tuple(pre.image_size), tactile=tuple(pre.tactile_size))
+        if args.preset not in PRESET_SIZES:
+            raise ValueError(f"--preset {args.preset!r}: valid presets are {', '.join(PRESET_SIZES)}")
+        image_size, tactile_size = PRESET_SIZES[args.preset]
+        return SimConfig(image_size=image_size, tactile=tactile_size)
     return SimConfig(image_size=tuple(args.image_size), tactile=tuple(args.tactile_size) if args.tactile_size else None)
 
 

@@ -26,12 +26,15 @@ import argparse
 import functools
 import os
 import sys
-import tempfile
 import time
 from dataclasses import dataclass
+from typing import Callable
 
 import numpy as np
 import pybullet as p
+from PIL import Image, ImageDraw
+
+import storage
 
 
 @dataclass(frozen=True)
@@ -448,18 +451,9 @@ def contact_depth(client_id: int, body: int, robot: int, link: int) -> float:
 
 RIG_ARM_POSE = (0.0, -0.3, 0.0, -2.2, 0.0, 2.0, 0.785)   # hand pointing down over the table, fingers along world y
 
-
-def panda_rig(client_id: int, opening: float = 0.06) -> int:
-    """The low-poly Panda in RIG_ARM_POSE, joints held by their motors, fingers at `opening` (m, both together)."""
-    import sim_tasks  # the robot loader lives with the scenes; imported here so sim_tasks may import this file
-    robot = sim_tasks.load_panda(client_id, lowpoly=True)
-    for j, q in zip(sim_tasks.PANDA_ARM_JOINTS, RIG_ARM_POSE):
-        p.resetJointState(robot, j, q, physicsClientId=client_id)
-        p.setJointMotorControl2(robot, j, p.POSITION_CONTROL, q, force=87, physicsClientId=client_id)
-    for j in sim_tasks.PANDA_FINGER_JOINTS:
-        p.resetJointState(robot, j, opening / 2, physicsClientId=client_id)
-        p.setJointMotorControl2(robot, j, p.POSITION_CONTROL, opening / 2, force=20, physicsClientId=client_id)
-    return robot
+# The gallery, calibration and benchmark need a robot; the robot lives with the scenes (sim_tasks.panda_rig), so
+# they take its loader from the caller: rig(client, opening) -> the Panda in RIG_ARM_POSE, fingers `opening` apart.
+Rig = Callable[[int, float], int]
 
 
 def grip(client_id: int, robot: int, force: float, steps: int = 480) -> None:
@@ -492,11 +486,11 @@ GALLERY_SCENES: dict[str, tuple[str, float, list]] = {
 }
 
 
-def gallery_images(cfg: TactileConfig) -> dict[str, np.ndarray]:
+def gallery_images(rig: Rig, cfg: TactileConfig) -> dict[str, np.ndarray]:
     """Left-sensor image of each GALLERY_SCENES entry, from real pybullet contacts (bodies placed on the pad)."""
     client = p.connect(p.DIRECT)
     try:
-        robot = panda_rig(client)
+        robot = rig(client, 0.06)
         left, _ = attach_panda(client, robot, cfg)
         out = {}
         for name, (shape, size, placements) in GALLERY_SCENES.items():
@@ -511,10 +505,9 @@ def gallery_images(cfg: TactileConfig) -> dict[str, np.ndarray]:
         p.disconnect(client)
 
 
-def write_gallery(path: str, cfg: TactileConfig = TactileConfig(), hires: int = 128) -> None:
+def write_gallery(path: str, rig: Rig, cfg: TactileConfig = TactileConfig(), hires: int = 128) -> None:
     """Labelled gallery PNG: the default size (nearest-upscaled) above a hires x hires rendering of the same scenes."""
-    from PIL import Image, ImageDraw
-    rows = [gallery_images(cfg), gallery_images(TactileConfig(size=(hires, hires)))]
+    rows = [gallery_images(rig, cfg), gallery_images(rig, TactileConfig(size=(hires, hires)))]
     names = list(GALLERY_SCENES)
     label_h, gap = 14, 4
     canvas = Image.new("RGB", (len(names) * (hires + gap) + gap, 2 * (hires + label_h + gap) + gap), (255, 255, 255))
@@ -526,18 +519,15 @@ def write_gallery(path: str, cfg: TactileConfig = TactileConfig(), hires: int = 
             size = cfg.size if r == 0 else (hires, hires)
             draw.text((x, y), f"{name} ({size[0]}x{size[1]})" if k == 0 else name, fill=(0, 0, 0))
             canvas.paste(Image.fromarray(images[name]).resize((hires, hires), Image.NEAREST), (x, y + label_h))
-    folder = os.path.dirname(os.path.abspath(path))
-    with tempfile.NamedTemporaryFile(dir=folder, suffix=".png", delete=False) as f:
-        canvas.save(f, format="PNG", optimize=True)
-    os.replace(f.name, path)
+    storage.atomic_write(path, lambda tmp: canvas.save(tmp, format="PNG", optimize=True))
 
 
 # ----------------------------------------------------------------------------------------------------------------
 # Calibration, benchmark, command line
 # ----------------------------------------------------------------------------------------------------------------
 
-def calibration_tables(depths_mm=(0.05, 0.1, 0.2, 0.4, 0.7, 1.0, 1.5, 3.0), forces=(1.0, 2.0, 5.0, 10.0, 20.0),
-                       cfg: TactileConfig = TactileConfig()) -> tuple[list, list]:
+def calibration_tables(rig: Rig, depths_mm=(0.05, 0.1, 0.2, 0.4, 0.7, 1.0, 1.5, 3.0),
+                       forces=(1.0, 2.0, 5.0, 10.0, 20.0), cfg: TactileConfig = TactileConfig()) -> tuple[list, list]:
     """Depth-read penetration vs pybullet's contactDistance.
 
     Placement sweep: a 10 mm sphere put at nominal depth d into the left pad, at the centre and off centre;
@@ -546,7 +536,7 @@ def calibration_tables(depths_mm=(0.05, 0.1, 0.2, 0.4, 0.7, 1.0, 1.5, 3.0), forc
     """
     client = p.connect(p.DIRECT)
     try:
-        robot = panda_rig(client)
+        robot = rig(client, 0.06)
         left, right = attach_panda(client, robot, cfg)
         sphere = make_probe(client, "sphere", 0.010)
         placed = []
@@ -571,7 +561,7 @@ def calibration_tables(depths_mm=(0.05, 0.1, 0.2, 0.4, 0.7, 1.0, 1.5, 3.0), forc
         p.disconnect(client)
 
 
-def benchmark(cfg: TactileConfig = TactileConfig(), frames: int = 300) -> tuple[float, float]:
+def benchmark(rig: Rig, cfg: TactileConfig = TactileConfig(), frames: int = 300) -> tuple[float, float]:
     """(synthesis frames/s, full sensor pairs/s) at cfg.size.
 
     Synthesis: `synthesize` on a sphere imprint with a slide. Full sensor: both fingers' depth render plus
@@ -592,7 +582,7 @@ def benchmark(cfg: TactileConfig = TactileConfig(), frames: int = 300) -> tuple[
     client = p.connect(p.DIRECT)
     try:
         p.setGravity(0, 0, -9.81, physicsClientId=client)
-        robot = panda_rig(client, opening=0.06)
+        robot = rig(client, 0.06)
         left, right = attach_panda(client, robot, cfg)
         center = (left.pad_frame()[0] + right.pad_frame()[0]) / 2
         table = p.createCollisionShape(p.GEOM_BOX, halfExtents=[0.3, 0.3, 0.02], physicsClientId=client)
@@ -618,7 +608,7 @@ def benchmark(cfg: TactileConfig = TactileConfig(), frames: int = 300) -> tuple[
         p.disconnect(client)
 
 
-def main(argv: list[str] | None = None) -> None:
+def main(argv: list[str] | None, rig: Rig) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--bench", action="store_true", help="print synthesis frames/s and full sensor pairs/s")
     ap.add_argument("--calibrate", action="store_true", help="print depth-vs-physics penetration tables")
@@ -626,11 +616,12 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--size", type=int, nargs=2, metavar=("H", "W"), help="image size (default: TactileConfig.size)")
     args = ap.parse_args(argv)
     if not (args.bench or args.calibrate or args.gallery):
-        ap.error("nothing to do: pass --bench, --calibrate and/or --gallery out.png")
+        print("error: nothing to do: pass --bench, --calibrate and/or --gallery out.png", file=sys.stderr)
+        return 2
     cfg = TactileConfig(size=tuple(args.size)) if args.size else TactileConfig()
     print(f"TactileConfig: {cfg}")
     if args.calibrate:
-        placed, pressed = calibration_tables(cfg=cfg)
+        placed, pressed = calibration_tables(rig, cfg=cfg)
         print("placement sweep (10 mm sphere put into the left pad; mm)\n  depth   u     v    physics  depth-read  error")
         for d, u, v, phys, read in placed:
             print(f"  {d:5.2f} {u:5.1f} {v:5.1f}   {phys:6.3f}   {read:6.3f}    {read - phys:+6.3f}")
@@ -638,13 +629,17 @@ def main(argv: list[str] | None = None) -> None:
         for f, fn, phys, read, sat in pressed:
             print(f"  {f:6.1f}   {fn:7.2f}    {phys:7.3f}     {read:7.3f}        {sat:5.2f}")
     if args.bench:
-        synth_fps, pairs = benchmark(cfg)
+        synth_fps, pairs = benchmark(rig, cfg)
         print(f"synthesis (numpy) {cfg.size[0]}x{cfg.size[1]}: {synth_fps:.0f} frames/s (target >= 1000)")
         print(f"full sensor, both fingers, real grasp: {pairs:.0f} pairs/s (target >= 200)")
     if args.gallery:
-        write_gallery(args.gallery, cfg)
+        write_gallery(args.gallery, rig, cfg)
         print(f"wrote {args.gallery} ({os.path.getsize(args.gallery) / 1024:.0f} kB)")
+    return 0
 
 
 if __name__ == "__main__":
-    main(sys.argv[1:])
+    # Run as a script, the tools need the robot: the library never imports sim_tasks (which imports it), the
+    # command does, and runs sim_tasks' copy of this module so that one set of classes is in play.
+    import sim_tasks
+    sys.exit(sim_tasks.tactile.main(sys.argv[1:], sim_tasks.panda_rig))

@@ -33,7 +33,6 @@ import tempfile
 import time
 from dataclasses import dataclass, field
 
-import h5py
 import numpy as np
 import torch
 import torch.distributed as dist
@@ -42,6 +41,7 @@ import act
 import afm
 import oracle
 import sim_tasks
+import storage
 
 TASK_NAMES = tuple(sim_tasks.TASKS)   # registered in the paper's Table 1 row order
 ARMS = act.ARMS                        # act = UniVTAC-ACT*, then the AFM family
@@ -65,27 +65,19 @@ def split_episodes(task: str) -> dict[str, list[int]]:
 
 @dataclass(frozen=True)
 class Preset:
-    """Every number of the protocol. Defaults are the paper's (Sec. III-C, IV-D, SPEC section 3)."""
+    """Every number of the protocol. Defaults are the paper's (Sec. III-C, IV-D, SPEC section 3).
+
+    The model's numbers live in its own configs under their own names (`act` is an act.ACTConfig, `afm` an
+    afm.AFMConfig, both with the paper's defaults); `act.cameras` and `afm.route` are filled per task and arm.
+    """
     name: str = "paper"
-    # demos (must equal the recorded data's SimConfig; UniVTAC renders 320x240 RGB, tactile fed at 256x256)
-    image_size: tuple[int, int] = (240, 320)
-    tactile_size: tuple[int, int] = (256, 256)
-    # ACT (Sec. III-C)
-    chunk: int = 50
-    hidden: int = 512
-    heads: int = 8
-    enc_layers: int = 4
-    dec_layers: int = 7
-    ff: int = 3200
-    dropout: float = 0.1
-    latent: int = 32
-    kl_weight: float = 10.0
-    backbone_norm: str = "frozen_bn"  # ACT's FrozenBatchNorm2d in every ResNet-18; "group" = GroupNorm (act.BACKBONE_NORMS)
+    # demos: must equal the recorded data's SimConfig (sizes defined once, in sim_tasks.PRESET_SIZES)
+    image_size: tuple[int, int] = sim_tasks.PRESET_SIZES["paper"][0]
+    tactile_size: tuple[int, int] = sim_tasks.PRESET_SIZES["paper"][1]
+    act: act.ACTConfig = field(default_factory=act.ACTConfig)      # Sec. III-C: chunk 50, hidden 512, 8 heads, ...
+    afm: afm.AFMConfig = field(default_factory=afm.AFMConfig)      # Sec. III-A/B: N = 100 future frames, 12 slots
     augment_shift: int = 0           # baseline training only: random shift of each camera image by up to this many
                                      # pixels (DrQ: replicate-pad, random crop back); 0 = off, as the paper
-    # oracle (Sec. III-A): at most N future frames per stream
-    n_future: int = 100
-    future_chunk: int = 8           # future frames encoded per pass: memory only, same outputs
     train_future_encoders: bool = True   # paper: the future ResNet-18s train; False freezes them at their
                                          # baseline copies, so their features are computed once per demo frame
     # baseline UniVTAC-ACT* (UniVTAC's ACT config): constant lr, AdamW
@@ -105,12 +97,8 @@ class Preset:
     diag_every: int = 100
     ckpt_every: int = 500
 
-    def steps(self, arm: str) -> int:
-        return self.act_steps if arm == "act" else self.afm_steps
-
     def validate(self) -> None:
-        if self.hidden % self.heads:
-            raise ValueError(f"preset {self.name}: hidden={self.hidden} is not divisible by heads={self.heads}")
+        """The model configs validate themselves when built; what is left is the protocol's own numbers."""
         if self.augment_shift < 0 or 2 * self.augment_shift >= min(self.image_size):
             raise ValueError(f"preset {self.name}: augment_shift={self.augment_shift} must be >= 0 and less than "
                              f"half the image size {self.image_size}")
@@ -127,22 +115,30 @@ PRESETS: dict[str, Preset] = {
     # chosen on development episodes (reports/cpu/ablation/): GroupNorm, one
     # decoder layer, batch 32 x 1800 steps (0.79 s/step, under 40 min a task).
     "cpu": dataclasses.replace(
-        PAPER, name="cpu", image_size=(64, 64), tactile_size=(32, 32), hidden=128, ff=512,
-        backbone_norm="group", dec_layers=1, train_future_encoders=False, act_steps=1800, act_batch=32,
-        act_lr=1e-4, afm_steps=500, micro_batch=16, lr=1e-4, gate_lr=4e-3, diag_every=50, ckpt_every=100),
+        PAPER, name="cpu", image_size=sim_tasks.PRESET_SIZES["cpu"][0], tactile_size=sim_tasks.PRESET_SIZES["cpu"][1],
+        act=act.ACTConfig(hidden_dim=128, dim_feedforward=512, dec_layers=1, backbone_norm="group"),
+        train_future_encoders=False, act_steps=1800, act_batch=32, act_lr=1e-4, afm_steps=500, micro_batch=16,
+        lr=1e-4, gate_lr=4e-3, diag_every=50, ckpt_every=100),
     # tests only: seconds per run
     "smoke": dataclasses.replace(
-        PAPER, name="smoke", image_size=(32, 32), tactile_size=(32, 32), chunk=10, hidden=32, heads=2,
-        enc_layers=1, dec_layers=1, ff=64, dropout=0.0, latent=8, n_future=4, future_chunk=2, act_steps=4, act_batch=2,
-        afm_steps=4, micro_batch=1, effective_batch=2, diag_every=2, ckpt_every=2),
+        PAPER, name="smoke", image_size=sim_tasks.PRESET_SIZES["smoke"][0],
+        tactile_size=sim_tasks.PRESET_SIZES["smoke"][1],
+        act=act.ACTConfig(chunk_size=10, hidden_dim=32, n_heads=2, enc_layers=1, dec_layers=1, dim_feedforward=64,
+                          dropout=0.0, latent_dim=8),
+        afm=afm.AFMConfig(n_future=4, future_chunk=2), act_steps=4, act_batch=2, afm_steps=4, micro_batch=1,
+        effective_batch=2, diag_every=2, ckpt_every=2),
 }
 
 
 WHY = {  # printed beside each deviation when a run starts
     "image_size": "rendering and ResNet cost on CPU",
     "tactile_size": "rendering and ResNet cost on CPU",
-    "hidden": "transformer cost on CPU (layers, heads, chunk kept)",
-    "ff": "transformer cost on CPU",
+    "act.hidden_dim": "transformer cost on CPU (encoder layers, heads, chunk kept)",
+    "act.dim_feedforward": "transformer cost on CPU",
+    "act.dec_layers": "the public ACT code reads the first decoder layer's output, so its baseline computes one; "
+                      "far cheaper on CPU (dev ablation: 9/30 vs 6/30)",
+    "act.backbone_norm": "from random weights frozen batch norm normalises nothing; GroupNorm does (Diffusion "
+                         "Policy; dev ablation: 11/30 vs 6/30)",
     "train_future_encoders": "their backward dominates AFM cost; frozen copies are encoded once per frame",
     "act_steps": "CPU budget: 1800 x 32 = 57.6k samples (the paper's 256k) fit 40 min a task on 2 cores",
     "act_batch": "CPU budget: 32 trains more samples per second than 8 (dev ablation: 10/30 vs 6/30)",
@@ -151,21 +147,31 @@ WHY = {  # printed beside each deviation when a run starts
     "micro_batch": "memory only: the effective batch is unchanged",
     "lr": "4x fewer steps than the paper",
     "gate_lr": "4x fewer steps: lets the gates travel as far as in the paper's 2000 steps",
-    "backbone_norm": "from random weights frozen batch norm normalises nothing; GroupNorm does (Diffusion Policy)",
     "augment_shift": "from-scratch encoders on 40-50 demos overfit; random shift is DrQ's and Diffusion Policy's "
                      "remedy (training only; cameras, not tactile pads; off in the AFM family, whose current "
                      "encoders are frozen and cached)",
-    "dec_layers": "the public ACT code reads the first decoder layer's output, so its baseline computes one; "
-                  "far cheaper on CPU",
     "diag_every": "shorter run",
     "ckpt_every": "shorter run, resumable more often",
 }
+NESTED = ("act", "afm")   # Preset fields that are model configs: their fields are named act.<field>, afm.<field>
+
+
+def flat_fields(preset: Preset) -> dict[str, object]:
+    """Every number of the preset by name: its own fields, and act.<field> / afm.<field> of the model configs."""
+    out = {}
+    for f in dataclasses.fields(preset):
+        value = getattr(preset, f.name)
+        if f.name in NESTED:
+            out |= {f"{f.name}.{g.name}": getattr(value, g.name) for g in dataclasses.fields(value)}
+        elif f.name != "name":
+            out[f.name] = value
+    return out
 
 
 def deviations(preset: Preset) -> dict[str, tuple]:
     """{field: (paper value, preset value)} for every field where the preset departs from the paper."""
-    return {f.name: (getattr(PAPER, f.name), getattr(preset, f.name))
-            for f in dataclasses.fields(Preset) if f.name != "name" and getattr(PAPER, f.name) != getattr(preset, f.name)}
+    paper = flat_fields(PAPER)
+    return {name: (paper[name], value) for name, value in flat_fields(preset).items() if paper[name] != value}
 
 
 # ----------------------------------------------------------------------------- demos
@@ -193,8 +199,8 @@ def demos_digest(manifest: dict, episodes) -> str:
         rows = [(int(e), manifest["episodes"][str(e)]["sha256"]) for e in sorted(episodes)]
     except KeyError as err:
         raise ValueError(f"manifest of {manifest.get('task')!r} has no demo for episode {err}; "
-                         + oracle.record_hint(manifest.get("task", "TASK"), str(err).strip("'"),
-                                              sim_config=manifest.get("sim_config"))) from None
+                         + storage.record_hint(manifest.get("task", "TASK"), str(err).strip("'"),
+                                             sim_config=manifest.get("sim_config"))) from None
     return hashlib.sha256(json.dumps(rows).encode()).hexdigest()
 
 
@@ -204,8 +210,8 @@ def load_demos(data_dir: str, task: str, episodes, preset: Preset) -> tuple[list
     The data's recorded SimConfig must match the preset's image sizes: demos,
     training and evaluation read one task configuration (SPEC section 9).
     """
-    manifest = oracle.load_manifest(data_dir, task)
-    mpath = oracle.manifest_path(data_dir, task)
+    manifest = storage.load_manifest(data_dir, task)
+    mpath = storage.manifest_path(data_dir, task)
     sim = manifest.get("sim_config", {})
     want = {"image_size": list(preset.image_size), "tactile_size": list(preset.tactile_size)}
     got = {"image_size": list(sim.get("image_size", [])), "tactile_size": list(_tactile_size(sim))}
@@ -213,34 +219,25 @@ def load_demos(data_dir: str, task: str, episodes, preset: Preset) -> tuple[list
         raise ValueError(f"{mpath}: demos were recorded with {got}, preset {preset.name!r} needs {want}; "
                          f"record with `python sim_tasks.py --task {task} --preset {preset.name} --out DIR` "
                          "and pass --data DIR")
-    demos = []
+    loaded = []
     for e in episodes:
         entry = manifest["episodes"].get(str(e))
-        if entry is None or not (entry.get("success") and entry.get("verified")):
+        if not storage.is_verified(entry):
             raise ValueError(f"{mpath}: episode {e} has no verified demo; "
-                             + oracle.record_hint(task, str(e), preset.name))
-        path = os.path.join(data_dir, task, entry.get("file", f"episode_{e}.hdf5"))
-        if not os.path.isfile(path) or oracle.file_sha256(path) != entry.get("sha256"):
+                             + storage.record_hint(task, str(e), preset.name))
+        path = storage.episode_path(data_dir, task, e, entry)
+        if not os.path.isfile(path) or storage.file_sha256(path) != entry.get("sha256"):
             raise ValueError(f"{path}: missing or differs from {mpath} (sha256); delete it and "
-                             + oracle.record_hint(task, str(e), preset.name))
-        demos.append(_read_demo(path, e))
-    return demos, demos_digest(manifest, episodes)
+                             + storage.record_hint(task, str(e), preset.name))
+        f = storage.read_episode(path)
+        loaded.append(Demo(e, f["qpos"].astype(np.float32), f["images"], f["action_calls"].astype(np.float32),
+                           int(f["attrs"]["frame_every"])))
+    return loaded, demos_digest(manifest, episodes)
 
 
 def _tactile_size(sim: dict) -> list:
     t = sim.get("tactile")
     return list(t["size"]) if isinstance(t, dict) else list(t or [])
-
-
-def _read_demo(path: str, episode: int) -> Demo:
-    try:
-        with h5py.File(path, "r") as f:
-            images = {name: ds[()] for name, ds in f["observations/images"].items()}
-            return Demo(episode, f["observations/qpos"][()].astype(np.float32), images,
-                        f["action_calls"][()].astype(np.float32), int(f.attrs["frame_every"]))
-    except (OSError, KeyError) as err:
-        raise ValueError(f"{path}: unreadable or truncated demo ({str(err).splitlines()[0]}); "
-                         "delete it and re-record") from None
 
 
 def norm_stats(demos: list[Demo]) -> dict[str, np.ndarray]:
@@ -288,18 +285,6 @@ def random_shift(images: torch.Tensor, corners: np.ndarray, pad: int) -> torch.T
     return torch.stack([padded[b, :, y:y + H, x:x + W] for b, (y, x) in enumerate(corners.tolist())])
 
 
-def image_tensor(x: np.ndarray) -> torch.Tensor:
-    """(..., H, W, 3) uint8 -> (..., 3, H, W) float32 in [0, 1]."""
-    return torch.from_numpy(np.ascontiguousarray(x)).movedim(-1, -3).float().div_(255.0)
-
-
-def preprocess(qpos: np.ndarray, images: dict[str, np.ndarray], stats: dict) -> tuple[torch.Tensor, dict]:
-    """The one preprocessing of training and evaluation: qpos (B, 8) normalised with the training
-    split's statistics, images name -> (B, H, W, 3) uint8 to (B, 3, H, W) float in [0, 1]."""
-    q = torch.from_numpy((qpos - stats["qpos_mean"]) / stats["qpos_std"]).float()
-    return q, {n: image_tensor(v) for n, v in images.items()}
-
-
 def make_batch(demos: list[Demo], items: list[tuple[int, int]], streams: tuple[str, ...], stats: dict,
                chunk: int, ocfg: oracle.OracleConfig | None, encoded: list[dict] | None = None,
                current: tuple[list[torch.Tensor], tuple] | None = None,
@@ -314,7 +299,7 @@ def make_batch(demos: list[Demo], items: list[tuple[int, int]], streams: tuple[s
     frozen current encoders, see `encode_current_demos`) the current
     observation's tokens ('current') replace its images. With `shift`
     (corners from `shift_offsets`, pad) the named camera images are randomly
-    shifted: training augmentation only; evaluation calls `preprocess` alone.
+    shifted: training augmentation only; evaluation calls `act.preprocess` alone.
     """
     actions, is_pad, windows = [], [], []
     for i, t in items:
@@ -325,7 +310,7 @@ def make_batch(demos: list[Demo], items: list[tuple[int, int]], streams: tuple[s
         is_pad.append(np.arange(chunk) >= len(a))
         if ocfg is not None:
             windows.append(oracle.sample_window(t, d.T, ocfg))        # Eq. 1 with tau_ref = t
-    qpos, images = preprocess(np.stack([demos[i].qpos[t] for i, t in items]),
+    qpos, images = act.preprocess(np.stack([demos[i].qpos[t] for i, t in items]),
                               {n: np.stack([demos[i].images[n][t] for i, t in items])
                                for n in (streams if current is None else ())}, stats)
     if shift is not None:
@@ -342,7 +327,7 @@ def make_batch(demos: list[Demo], items: list[tuple[int, int]], streams: tuple[s
     future = {"phase": torch.from_numpy(np.stack([w[1] for w in windows])),
               "mask": torch.from_numpy(np.stack([w[2] for w in windows]))}
     if encoded is None:
-        batch["future"] = future | {n: image_tensor(np.stack([demos[i].images[n][w[0]] for (i, _), w in
+        batch["future"] = future | {n: act.image_tensor(np.stack([demos[i].images[n][w[0]] for (i, _), w in
                                                                zip(items, windows)])) for n in streams}
     else:
         batch["future_streams"] = future | {m: torch.stack([encoded[i][m][w[0]] for (i, _), w in
@@ -358,7 +343,7 @@ def encode_demos(model: act.ACTPolicy, demos: list[Demo]) -> list[dict[str, torc
     dropout) maps a frame to the same features at every step.
     """
     names = model.future.encoders.stream_names
-    return [{m: x[0] for m, x in model.future.encode_frames({n: image_tensor(d.images[n])[None] for n in names}).items()}
+    return [{m: x[0] for m, x in model.future.encode_frames({n: act.image_tensor(d.images[n])[None] for n in names}).items()}
             for d in demos]
 
 
@@ -371,11 +356,42 @@ def encode_current_demos(model: act.ACTPolicy, demos: list[Demo]) -> tuple[list[
     family trains without augmentation (`augment_shift` is the baseline's only).
     """
     dev = next(model.parameters()).device
-    out = [model.encode_current({n: image_tensor(d.images[n]).to(dev) for n in model.cfg.streams}) for d in demos]
+    out = [model.encode_current({n: act.image_tensor(d.images[n]).to(dev) for n in model.cfg.streams}) for d in demos]
     return [tokens.cpu() for tokens, _ in out], out[0][1]
 
 
-# ----------------------------------------------------------------------------- model, optimiser, schedule
+# ----------------------------------------------------------------------------- the two stages
+
+@dataclass(frozen=True)
+class Stage:
+    """Everything that differs between the baseline stage (Sec. III-C, UniVTAC's ACT config) and the AFM
+    family's (Sec. IV-D), in one place: `train` reads these and never asks which arm it is training."""
+    arm: str
+    steps: int
+    micro_batch: int                 # samples per forward pass (gradient accumulation fills the effective batch)
+    effective_batch: int             # samples per optimizer step, over all processes
+    lr: float
+    weight_decay: float
+    gate_lr: float | None            # AFM family: the gates' own lr without weight decay; None: one group
+    min_lr: float | None             # AFM family: cosine to this floor; None: constant lr (the baseline)
+    clip: float | None               # global grad-norm clip; None: not clipped (the baseline)
+    from_baseline: bool              # initialised from the baseline checkpoint, current encoders frozen
+    frozen_future_encoders: bool     # future ResNet-18s frozen: their features computed once per demo frame
+    reads_future: bool               # afm, ifm gather oracle windows; act and zero-train never read one
+    augment_shift: int               # random camera shift (px); the baseline's only (AFM: frozen, cached)
+
+
+def stage(preset: Preset, arm: str, steps: int | None = None) -> Stage:
+    """The stage `arm` trains in under `preset` (`steps` overrides the preset's budget)."""
+    if arm == "act":
+        return Stage(arm, steps or preset.act_steps, preset.act_batch, preset.act_batch, preset.act_lr,
+                     preset.act_wd, gate_lr=None, min_lr=None, clip=None, from_baseline=False,
+                     frozen_future_encoders=False, reads_future=False, augment_shift=preset.augment_shift)
+    return Stage(arm, steps or preset.afm_steps, preset.micro_batch, preset.effective_batch, preset.lr,
+                 preset.weight_decay, preset.gate_lr, preset.min_lr, preset.clip, from_baseline=True,
+                 frozen_future_encoders=not preset.train_future_encoders, reads_future=arm in ("afm", "ifm"),
+                 augment_shift=0)
+
 
 def cameras_of(task: str) -> tuple[str, ...]:
     """The task's camera contract (Sec. III-A: head + wrist for Insert Tube and Lift Can, head elsewhere)."""
@@ -383,42 +399,39 @@ def cameras_of(task: str) -> tuple[str, ...]:
 
 
 def act_config(preset: Preset, task: str) -> act.ACTConfig:
-    return act.ACTConfig(chunk_size=preset.chunk, hidden_dim=preset.hidden, n_heads=preset.heads,
-                         enc_layers=preset.enc_layers, dec_layers=preset.dec_layers, dim_feedforward=preset.ff,
-                         dropout=preset.dropout, latent_dim=preset.latent, kl_weight=preset.kl_weight,
-                         cameras=cameras_of(task), backbone_norm=preset.backbone_norm)
+    return dataclasses.replace(preset.act, cameras=cameras_of(task))
 
 
 def afm_config(preset: Preset, arm: str) -> afm.AFMConfig:
-    return afm.AFMConfig(n_future=preset.n_future, future_chunk=preset.future_chunk, route=act.ROUTE_OF_ARM[arm])
+    return dataclasses.replace(preset.afm, route=act.ROUTE_OF_ARM[arm])
 
 
-def lr_lambdas(preset: Preset, arm: str, groups: list[dict], total: int) -> list:
+def lr_lambdas(st: Stage, groups: list[dict]) -> list:
     """Per-group lr multipliers. Baseline: constant (UniVTAC's ACT). AFM family: cosine from each
-    group's base lr (1e-5, gates 1e-3) down to min_lr = 1e-6 at the last of `total` steps (Sec. IV-D)."""
-    if arm == "act":
+    group's base lr (1e-5, gates 1e-3) down to min_lr = 1e-6 at the last step (Sec. IV-D)."""
+    if st.min_lr is None:
         return [lambda step: 1.0 for _ in groups]
 
     def cosine(base: float):
-        floor = min(preset.min_lr, base) / base
-        return lambda step: floor + (1 - floor) * 0.5 * (1 + math.cos(math.pi * min(step, total) / total))
+        floor = min(st.min_lr, base) / base
+        return lambda step: floor + (1 - floor) * 0.5 * (1 + math.cos(math.pi * min(step, st.steps) / st.steps))
     return [cosine(g["lr"]) for g in groups]
 
 
-def build_optimizer(model: act.ACTPolicy, preset: Preset, arm: str, total: int):
-    if arm == "act":
+def build_optimizer(model: act.ACTPolicy, st: Stage):
+    if st.gate_lr is None:
         groups = [{"name": "default", "params": [p for p in model.parameters() if p.requires_grad],
-                   "lr": preset.act_lr, "weight_decay": preset.act_wd}]
+                   "lr": st.lr, "weight_decay": st.weight_decay}]
     else:
-        groups = act.param_groups(model, preset.lr, preset.weight_decay, preset.gate_lr)
+        groups = act.param_groups(model, st.lr, st.weight_decay, st.gate_lr)
     optimizer = torch.optim.AdamW(groups, fused=True)
-    scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lr_lambdas(preset, arm, groups, total))
+    scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lr_lambdas(st, groups))
     return optimizer, scheduler
 
 
 # ----------------------------------------------------------------------------- checkpoints
 
-SOURCE_FILES = ("sim_tasks.py", "tactile.py", "oracle.py", "afm.py", "act.py", "train.py")
+SOURCE_FILES = ("storage.py", "sim_tasks.py", "tactile.py", "oracle.py", "afm.py", "act.py", "train.py")
 
 
 def code_version() -> str:
@@ -435,10 +448,8 @@ def run_dir(runs: str, preset: str, task: str, arm: str) -> str:
     return os.path.join(runs, preset, task, arm)
 
 
-def atomic_save(obj: dict, path: str) -> None:
-    tmp = f"{path}.{os.getpid()}.tmp"
-    torch.save(obj, tmp)
-    os.replace(tmp, path)
+def save_checkpoint(obj: dict, path: str) -> None:
+    storage.atomic_write(path, lambda tmp: torch.save(obj, tmp))
 
 
 def checkpoint_meta(arm: str, task: str, preset: Preset, step: int, model: act.ACTPolicy, norm: dict,
@@ -513,92 +524,132 @@ def to_device(batch, device: torch.device):
     return batch.to(device, non_blocking=True) if isinstance(batch, torch.Tensor) else batch
 
 
-def batch_layout(preset: Preset, arm: str, world: int) -> tuple[int, int]:
-    """(micro batch, accumulation per process) keeping the preset's effective batch for any process count."""
-    micro, effective = (preset.act_batch, preset.act_batch) if arm == "act" else (preset.micro_batch,
-                                                                                  preset.effective_batch)
-    micro = min(micro, max(1, effective // world))
-    if effective % (micro * world):
-        raise ValueError(f"preset {preset.name}: effective batch {effective} cannot be split into "
+def batch_layout(st: Stage, world: int) -> tuple[int, int]:
+    """(micro batch, accumulation per process) keeping the stage's effective batch for any process count."""
+    micro = min(st.micro_batch, max(1, st.effective_batch // world))
+    if st.effective_batch % (micro * world):
+        raise ValueError(f"effective batch {st.effective_batch} of --arm {st.arm} cannot be split into "
                          f"{world} process(es) x micro batch {micro}; use another --nproc_per_node")
-    return micro, effective // (micro * world)
+    return micro, st.effective_batch // (micro * world)
+
+
+@dataclass
+class Run:
+    """Where one (preset, task, arm) run lives, and the baseline checkpoint an AFM-family run starts from."""
+    out_dir: str
+    final: str
+    resume: str
+    log: str
+    baseline: str
+    baseline_sha: str | None         # sha256 of the baseline checkpoint (AFM family), recorded in every checkpoint
+
+
+def run_paths(runs: str, preset: Preset, task: str, st: Stage) -> Run:
+    out_dir = run_dir(runs, preset.name, task, st.arm)
+    base = os.path.join(run_dir(runs, preset.name, task, "act"), "final.pt")
+    sha = storage.file_sha256(base) if st.from_baseline and os.path.isfile(base) else None
+    return Run(out_dir, os.path.join(out_dir, "final.pt"), os.path.join(out_dir, "resume.pt"),
+               os.path.join(out_dir, "log.jsonl"), base, sha)
+
+
+def already_trained(run: Run, st: Stage, task: str, preset: Preset) -> bool:
+    """--resume skips a run whose final.pt reached the requested step from the current baseline."""
+    if not os.path.isfile(run.final):
+        return False
+    trained = load_checkpoint(run.final, st.arm, task, preset.name)
+    return trained["step"] == st.steps and trained.get("baseline_sha256") == run.baseline_sha
+
+
+def build_policy(st: Stage, task: str, preset: Preset, run: Run, demos_sha: str, norm: dict
+                 ) -> tuple[act.ACTPolicy, dict]:
+    """A fresh baseline, or an AFM-family policy initialised from the baseline checkpoint (whose
+    normalisation statistics it keeps); returns (policy, normalisation)."""
+    if not st.from_baseline:
+        return act.ACTPolicy(act_config(preset, task), st.arm), norm
+    base = load_checkpoint(run.baseline, "act", task, preset.name)
+    if base["data"]["demos_sha256"] != demos_sha:
+        raise ValueError(f"{run.baseline}: baseline was trained on other demos (demos_sha256 differs); "
+                         f"retrain it with `python train.py --arm act --task {task} --preset {preset.name}`")
+    model = act.ACTPolicy.from_baseline(policy_from_checkpoint(base), st.arm, afm_config(preset, st.arm))
+    if st.frozen_future_encoders:
+        model.future.encoders.requires_grad_(False)
+    return model, {k: np.asarray(v, np.float32) for k, v in base["norm"].items()}
+
+
+def restore(run: Run, st: Stage, task: str, preset: Preset, model: act.ACTPolicy, optimizer, scheduler,
+            log) -> int:
+    """With --resume, load resume.pt (model, optimizer, schedule) and return its step; else 0."""
+    if not os.path.isfile(run.resume):
+        log(f"--resume: no {run.resume} yet, starting from step 0")
+        return 0
+    state = load_checkpoint(run.resume, st.arm, task, preset.name)
+    if state.get("baseline_sha256") != run.baseline_sha:
+        raise ValueError(f"{run.resume}: started from another baseline checkpoint than {run.baseline}; "
+                         "delete it (or run without --resume) to train from the current baseline")
+    model.load_state_dict(state["model"])
+    optimizer.load_state_dict(state["optimizer"])
+    scheduler.load_state_dict(state["scheduler"])
+    log(f"resuming {run.resume} at step {state['step']}")
+    return state["step"]
 
 
 def train(arm: str, task: str, preset: Preset, data_dir: str, runs: str, seed: int = 0, steps: int | None = None,
           resume: bool = False, episodes=None, log=None) -> str:
     """Train one arm on one task (on `episodes`, default its training split); returns the final checkpoint path."""
     log = log or functools.partial(print, flush=True)
-    dd = init_dist() if not dist.is_initialized() else Dist(dist.get_rank(), dist.get_world_size())
-    steps = steps or preset.steps(arm)
-    out_dir = run_dir(runs, preset.name, task, arm)
-    os.makedirs(out_dir, exist_ok=True)
-    final = os.path.join(out_dir, "final.pt")
-    base_path = os.path.join(run_dir(runs, preset.name, task, "act"), "final.pt")
-    baseline_sha = oracle.file_sha256(base_path) if arm != "act" and os.path.isfile(base_path) else None
-    if resume and os.path.isfile(final):
-        trained = load_checkpoint(final, arm, task, preset.name)
-        if trained["step"] == steps and trained.get("baseline_sha256") == baseline_sha:
-            log(f"[{arm} {task}] {final} is already trained to step {steps}: nothing to resume")
-            return final
+    st = stage(preset, arm, steps)
+    run = run_paths(runs, preset, task, st)
+    os.makedirs(run.out_dir, exist_ok=True)
+    if resume and already_trained(run, st, task, preset):
+        log(f"[{arm} {task}] {run.final} is already trained to step {st.steps}: nothing to resume")
+        return run.final
     episodes = list(split_episodes(task)["train"] if episodes is None else episodes)
     demos, demos_sha = load_demos(data_dir, task, episodes, preset)
-    norm = norm_stats(demos)
     torch.manual_seed(seed)
-    if arm == "act":
-        model = act.ACTPolicy(act_config(preset, task), "act")
-    else:
-        base = load_checkpoint(base_path, "act", task, preset.name)
-        if base["data"]["demos_sha256"] != demos_sha:
-            raise ValueError(f"{base_path}: baseline was trained on other demos (demos_sha256 differs); "
-                             f"retrain it with `python train.py --arm act --task {task} --preset {preset.name}`")
-        model = act.ACTPolicy.from_baseline(policy_from_checkpoint(base), arm, afm_config(preset, arm))
-        norm = {k: np.asarray(v, np.float32) for k, v in base["norm"].items()}   # the baseline's statistics
-    if arm != "act" and not preset.train_future_encoders:
-        model.future.encoders.requires_grad_(False)
+    model, norm = build_policy(st, task, preset, run, demos_sha, norm_stats(demos))
+    dd = init_dist() if not dist.is_initialized() else Dist(dist.get_rank(), dist.get_world_size())
     model.to(dd.device)
-    optimizer, scheduler = build_optimizer(model, preset, arm, steps)
-    start = 0
-    resume_path = os.path.join(out_dir, "resume.pt")
-    if resume and os.path.isfile(resume_path):
-        state = load_checkpoint(resume_path, arm, task, preset.name)
-        if state.get("baseline_sha256") != baseline_sha:
-            raise ValueError(f"{resume_path}: started from another baseline checkpoint than {base_path}; "
-                             "delete it (or run without --resume) to train from the current baseline")
-        model.load_state_dict(state["model"])
-        optimizer.load_state_dict(state["optimizer"])
-        scheduler.load_state_dict(state["scheduler"])
-        start = state["step"]
-        log(f"resuming {resume_path} at step {start}")
-    elif resume:
-        log(f"--resume: no {resume_path} yet, starting from step 0")
+    optimizer, scheduler = build_optimizer(model, st)
+    start = restore(run, st, task, preset, model, optimizer, scheduler, log) if resume else 0
+    meta = functools.partial(checkpoint_meta, arm, task, preset, model=model, norm=norm, demos_sha=demos_sha,
+                             episodes=episodes, baseline_sha=run.baseline_sha)
+    fit(st, preset, model, optimizer, scheduler, demos, norm, seed, start, dd, run, meta, log, task)
+    if dd.main:
+        save_checkpoint(meta(step=st.steps) | {"model": model.state_dict()}, run.final)
+        log(f"[{arm} {task}] wrote {run.final}")
+    if dd.world > 1:
+        dist.barrier()
+    return run.final
+
+
+def fit(st: Stage, preset: Preset, model: act.ACTPolicy, optimizer, scheduler, demos: list[Demo], norm: dict,
+        seed: int, start: int, dd: Dist, run: Run, meta, log, task: str) -> None:
+    """Optimizer steps `start`..st.steps: samples keyed by (seed, step), diagnostics every diag_every steps,
+    resume.pt every ckpt_every steps."""
     net = model
     if dd.world > 1:
-        net = torch.nn.parallel.DistributedDataParallel(model, find_unused_parameters=arm == "zero-train")
-    micro, accum = batch_layout(preset, arm, dd.world)
-    ocfg = oracle.OracleConfig(n_future=preset.n_future) if arm in ("afm", "ifm") else None
+        net = torch.nn.parallel.DistributedDataParallel(model, find_unused_parameters=st.arm == "zero-train")
+    micro, accum = batch_layout(st, dd.world)
+    ocfg = oracle.OracleConfig(n_future=model.afm_cfg.n_future) if st.reads_future else None
     streams = model.cfg.streams
-    encoded = encode_demos(model, demos) if ocfg is not None and not preset.train_future_encoders else None
-    current = encode_current_demos(model, demos) if arm != "act" else None
-    augment = arm == "act" and preset.augment_shift > 0     # the AFM family's current encoders are frozen, cached
-    log_path = os.path.join(out_dir, "log.jsonl")
+    encoded = encode_demos(model, demos) if st.reads_future and st.frozen_future_encoders else None
+    current = encode_current_demos(model, demos) if st.from_baseline else None
     if dd.main:
-        trim_log(log_path, start)
-    clip = preset.clip if arm != "act" else None
+        trim_log(run.log, start)
     model.train()
     t0 = time.time()
-    for step in range(start, steps):
+    for step in range(start, st.steps):
         torch.manual_seed(int(np.random.SeedSequence([seed, step, dd.rank]).generate_state(1)[0]))  # dropout/CVAE noise keyed by step: exact resume
         items = step_items(demos, seed, step, micro * accum * dd.world)
         mine = slice(dd.rank * micro * accum, (dd.rank + 1) * micro * accum)
-        corners = (shift_offsets(seed, step, len(items), model.cfg.cameras, preset.augment_shift)
-                   if augment else {})
+        corners = shift_offsets(seed, step, len(items), model.cfg.cameras, st.augment_shift) if st.augment_shift else {}
         optimizer.zero_grad(set_to_none=True)
         total = 0.0
         for k in range(accum):
             part = slice(mine.start + k * micro, mine.start + (k + 1) * micro)
-            shift = ({n: c[part] for n, c in corners.items()}, preset.augment_shift) if augment else None
+            shift = ({n: c[part] for n, c in corners.items()}, st.augment_shift) if st.augment_shift else None
             batch = to_device(make_batch(demos, items[part], streams, norm,
-                                         preset.chunk, ocfg, encoded, current, shift), dd.device)
+                                         model.cfg.chunk_size, ocfg, encoded, current, shift), dd.device)
             sync = k == accum - 1
             with (net.no_sync() if dd.world > 1 and not sync else contextlib.nullcontext()):
                 out = net(batch["qpos"], batch["images"], batch["actions"], batch["is_pad"], batch.get("future"),
@@ -607,26 +658,18 @@ def train(arm: str, task: str, preset: Preset, data_dir: str, runs: str, seed: i
                 (losses["loss"] / accum).backward()
             total += losses["loss"].item() / accum
         lrs = {g["name"]: g["lr"] for g in optimizer.param_groups}     # the lr this step used
-        grad_norm = optimizer_step(optimizer, scheduler, clip)
+        grad_norm = optimizer_step(optimizer, scheduler, st.clip)
         done = step + 1
-        if dd.main and (done % preset.diag_every == 0 or done == steps or done == start + 1):
+        if dd.main and (done % preset.diag_every == 0 or done == st.steps or done == start + 1):
             record = {"step": done, "loss": total, "grad_norm": grad_norm,
                       "lr": lrs,
                       "sec_per_step": (time.time() - t0) / (done - start), **model.diagnostics(out)}
-            append_jsonl(log_path, record)
-            log(f"[{arm} {task}] step {done}/{steps} loss {total:.4f} grad {grad_norm:.3f} "
+            append_jsonl(run.log, record)
+            log(f"[{st.arm} {task}] step {done}/{st.steps} loss {total:.4f} grad {grad_norm:.3f} "
                 f"{record['sec_per_step']:.2f}s/step")
-        if dd.main and (done % preset.ckpt_every == 0 or done == steps):
-            meta = checkpoint_meta(arm, task, preset, done, model, norm, demos_sha, episodes, baseline_sha)
-            atomic_save(meta | {"model": model.state_dict(), "optimizer": optimizer.state_dict(),
-                                "scheduler": scheduler.state_dict()}, resume_path)
-    if dd.main:
-        meta = checkpoint_meta(arm, task, preset, steps, model, norm, demos_sha, episodes, baseline_sha)
-        atomic_save(meta | {"model": model.state_dict()}, final)
-        log(f"[{arm} {task}] wrote {final}")
-    if dd.world > 1:
-        dist.barrier()
-    return final
+        if dd.main and (done % preset.ckpt_every == 0 or done == st.steps):
+            save_checkpoint(meta(step=done) | {"model": model.state_dict(), "optimizer": optimizer.state_dict(),
+                                               "scheduler": scheduler.state_dict()}, run.resume)
 
 
 def optimizer_step(optimizer, scheduler, clip: float | None) -> float:
@@ -650,10 +693,7 @@ def trim_log(path: str, step: int) -> None:
         return
     with open(path) as f:
         lines = [ln for ln in f if ln.strip().endswith("}") and json.loads(ln)["step"] <= step]
-    tmp = path + ".tmp"
-    with open(tmp, "w") as f:
-        f.writelines(lines)
-    os.replace(tmp, path)
+    storage.atomic_write_bytes(path, "".join(lines).encode())
 
 
 # ----------------------------------------------------------------------------- the command
@@ -665,8 +705,7 @@ def sim_config(preset: Preset) -> sim_tasks.SimConfig:
 def ensure_demos(task: str, preset: Preset, data_dir: str, episodes, workers: int, log=print) -> None:
     """Record whichever of `episodes` have no verified demo yet (the recorder skips finished ones)."""
     try:
-        manifest = oracle.load_manifest(data_dir, task)
-        have = {int(e) for e, row in manifest["episodes"].items() if row.get("success") and row.get("verified")}
+        have = storage.verified_episodes(storage.load_manifest(data_dir, task))
     except FileNotFoundError:
         have = set()
     missing = sorted(set(episodes) - have)
@@ -694,7 +733,7 @@ def bench(preset: Preset, task: str, arms: tuple[str, ...], steps: int, log=prin
             with open(os.path.join(run_dir(runs, preset.name, task, arm), "log.jsonl")) as f:
                 at = {r["step"]: r["sec_per_step"] * r["step"] for r in map(json.loads, f)}   # seconds since start
             sec = (at[steps] - at[BENCH_WARMUP]) / (steps - BENCH_WARMUP)
-            micro, accum = batch_layout(preset, arm, 1)
+            micro, accum = batch_layout(stage(preset, arm), 1)
             out[arm] = {"sec_per_step": sec, "samples_per_s": micro * accum / sec, "batch": micro * accum}
     log(f"train.py --bench: preset {preset.name}, task {task}, steps {BENCH_WARMUP + 1}-{steps} timed, "
         f"{torch.get_num_threads()} torch threads")
@@ -724,29 +763,35 @@ def parse_args(argv=None) -> argparse.Namespace:
     ap.add_argument("--workers", type=int, default=max(1, min(2, os.cpu_count() or 1)),
                     help="recorder processes if demos must be recorded first")
     ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
-                    help="override a preset field for a recipe trial, e.g. --set backbone_norm=group "
+                    help="override a preset field for a recipe trial, e.g. --set act.backbone_norm=group "
                          "(printed with the deviations, stored in the checkpoint; give such runs their own --runs)")
     args = ap.parse_args(argv)
     if args.arm is None and not args.bench:
-        ap.error("--arm is required: act, afm, ifm, zero-train or all (or --bench)")
+        raise ValueError("--arm is required: act, afm, ifm, zero-train or all (or --bench)")
     return args
 
 
 def override(preset: Preset, assignments: list[str]) -> Preset:
-    """The preset with FIELD=VALUE overrides (VALUE read as JSON, else as a string), for recipe trials."""
-    fields = {f.name: f for f in dataclasses.fields(Preset)}
-    changes = {}
+    """The preset with FIELD=VALUE overrides (VALUE read as JSON, else as a string), for recipe trials.
+
+    FIELD is a name of `flat_fields` (act_batch, act.dec_layers, afm.n_future); a model-config field may also
+    be given bare (dec_layers) where only one config has it.
+    """
+    names = list(flat_fields(preset))
+    changes: dict[str, dict] = {"": {}, **{n: {} for n in NESTED}}
     for item in assignments:
         name, eq, text = item.partition("=")
-        if not eq or name not in fields or name == "name":
-            raise ValueError(f"--set {item!r}: expected FIELD=VALUE with FIELD one of "
-                             f"{', '.join(n for n in fields if n != 'name')}")
+        qualified = [n for n in names if n == name or n.split(".")[-1] == name and "." in n and "." not in name]
+        if not eq or len(qualified) != 1:
+            raise ValueError(f"--set {item!r}: expected FIELD=VALUE with FIELD one of {', '.join(names)}")
         try:
             value = json.loads(text)
         except json.JSONDecodeError:
             value = text
-        changes[name] = tuple(value) if isinstance(value, list) else value
-    return dataclasses.replace(preset, **changes)
+        config, _, field_name = qualified[0].rpartition(".")
+        changes[config][field_name] = tuple(value) if isinstance(value, list) else value
+    nested = {n: dataclasses.replace(getattr(preset, n), **changes[n]) for n in NESTED if changes[n]}
+    return dataclasses.replace(preset, **changes[""], **nested)
 
 
 def run_task(args: argparse.Namespace, preset: Preset, task: str, arms: tuple[str, ...]) -> None:
@@ -763,22 +808,31 @@ def run_task(args: argparse.Namespace, preset: Preset, task: str, arms: tuple[st
     base = os.path.join(run_dir(args.runs, preset.name, task, "act"), "final.pt")
     if "act" not in arms and not os.path.isfile(base):
         if torchrun:
-            raise SystemExit(f"{base}: no baseline checkpoint; train it first (python train.py --arm act "
-                             f"--task {task} --preset {preset.name})")
+            raise FileNotFoundError(f"{base}: no baseline checkpoint; train it first (python train.py --arm act "
+                                    f"--task {task} --preset {preset.name})")
         print(f"no baseline checkpoint at {base}: training UniVTAC-ACT* (--arm act) first")
         train("act", task, preset, args.data, args.runs, args.seed, resume=args.resume, episodes=episodes)
     for arm in arms:
         train(arm, task, preset, args.data, args.runs, args.seed, args.steps, args.resume, episodes)
 
 
-def main(argv=None) -> None:
-    args = parse_args(argv)
+def main(argv=None) -> int:
+    """The command; a bad flag or file is one line on stderr naming it and what to do, exit status 2."""
+    try:
+        run(parse_args(argv))
+    except (ValueError, FileNotFoundError) as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    return 0
+
+
+def run(args: argparse.Namespace) -> None:
     preset = override(PRESETS[args.preset], args.set)
     preset.validate()
     if args.steps is not None and args.steps < 1:
-        raise SystemExit(f"--steps {args.steps}: must be >= 1")
+        raise ValueError(f"--steps {args.steps}: must be >= 1")
     if args.workers < 1:
-        raise SystemExit(f"--workers {args.workers}: need at least 1 recorder process")
+        raise ValueError(f"--workers {args.workers}: need at least 1 recorder process")
     if int(os.environ.get("RANK", "0")) == 0:
         print(f"preset {preset.name}: deviations from the paper (field: paper -> here):")
         for name, (paper, here) in deviations(preset).items():
@@ -794,7 +848,4 @@ def main(argv=None) -> None:
 
 
 if __name__ == "__main__":
-    try:
-        main()
-    except (ValueError, FileNotFoundError) as err:
-        raise SystemExit(f"error: {err}")
+    sys.exit(main())

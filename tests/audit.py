@@ -23,6 +23,7 @@ import numpy as np
 import pybullet as p
 
 import sim_tasks as st
+import storage
 
 
 def key_pulled_without_turning(env):
@@ -134,9 +135,9 @@ def decisive_pixels(env) -> dict[str, int]:
 
 def demo_release_calls(data_dir: str, task: str) -> list[int | None]:
     """calls_after_release of every verified demo in data_dir/task (the manifest's rows)."""
-    with open(st.manifest_file(data_dir, task)) as f:
+    with open(storage.manifest_path(data_dir, task)) as f:
         rows = json.load(f)["episodes"]
-    return [calls_after_release(st.load_episode(os.path.join(data_dir, task, r["file"]))["action_calls"])
+    return [calls_after_release(storage.read_episode(os.path.join(data_dir, task, r["file"]))["action_calls"])
             for r in rows.values() if r.get("success") and r.get("verified")]
 
 

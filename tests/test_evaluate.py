@@ -20,6 +20,7 @@ import act
 import evaluate as ev
 import oracle
 import sim_tasks
+import storage
 import train
 from evaluate import CONDITIONS, EvalConfig
 
@@ -56,7 +57,7 @@ def load_policy(bench, condition: str):
 
 def reference(bench, policy, episode: int = 50):
     _, data, _ = bench
-    seed = oracle.load_manifest(data, TASK)["episodes"][str(episode)]["seed"]
+    seed = storage.load_manifest(data, TASK)["episodes"][str(episode)]["seed"]
     ref = oracle.load_reference(data, TASK, episode, seed, oracle.OracleConfig(n_future=policy.afm_cfg.n_future),
                                 policy.cfg.cameras)
     return ref, seed
@@ -74,14 +75,14 @@ def test_smoke_end_to_end_then_rerun_skips(bench, tmp_path):
                       log=logs.append)
     assert sorted(r.condition for r in ran) == sorted(CONDITIONS)
     mapping = json.load(open(ev.mapping_path(results, TASK)))
-    seed = oracle.load_manifest(data, TASK)["episodes"]["50"]["seed"]
+    seed = storage.load_manifest(data, TASK)["episodes"]["50"]["seed"]
     assert mapping["episodes"] == {"50": seed} and mapping["sha256"] == ev.rows_digest({50: seed})
     for condition in CONDITIONS:
         lines = [json.loads(ln) for ln in open(ev.results_path(results, TASK, condition))]
         assert len(lines) == 1
         line = lines[0]
         ckpt = ev.checkpoint_path(runs, "smoke", TASK, condition)
-        assert line["checkpoint"] == oracle.file_sha256(ckpt)[:12]
+        assert line["checkpoint"] == storage.file_sha256(ckpt)[:12]
         assert (line["episode"], line["seed"], line["condition"], line["horizon"]) == (50, seed, condition, MAX_CALLS)
         assert line["mapping"] == mapping["sha256"][:12]
         assert line["predicate_version"] == sim_tasks.get_task(TASK).predicate_version
@@ -112,7 +113,7 @@ def test_finished_episode_from_another_checkpoint_or_horizon_refused(bench, tmp_
     ev.append_result(ev.results_path(results, TASK, "act"), record)
     with pytest.raises(ValueError, match=r"act\.jsonl: episode 50 ran with checkpoint '0123456789ab'"):
         ev.plan_task(TASK, ["act"], EVAL, config(bench, results, max_calls=MAX_CALLS))
-    sha = oracle.file_sha256(ev.checkpoint_path(bench[2], "smoke", TASK, "act"))[:12]
+    sha = storage.file_sha256(ev.checkpoint_path(bench[2], "smoke", TASK, "act"))[:12]
     os.remove(ev.results_path(results, TASK, "act"))
     ev.append_result(ev.results_path(results, TASK, "act"), ev.RolloutResult(**{**record.__dict__, "checkpoint": sha}))
     with pytest.raises(ValueError, match=f"ran with horizon 5, this evaluation uses {sim_tasks.get_task(TASK).horizon}"):
@@ -154,10 +155,10 @@ def test_frames_encoded_once_equal_the_training_path(bench):
         obs = env.reset(seed)
     for p in (0, 9, 2 * ref.n_frames + 5):                # start, middle, past the end (padded window)
         window = ref.window(p)
-        future = {n: train.image_tensor(np.array(window[n]))[None] for n in policy.cfg.streams}
+        future = {n: act.image_tensor(np.array(window[n]))[None] for n in policy.cfg.streams}
         future |= {"phase": torch.from_numpy(window["phase"])[None], "mask": torch.from_numpy(window["mask"])[None]}
         with torch.no_grad():
-            qpos, images = train.preprocess(obs["qpos"][None], {n: obs["images"][n][None] for n in policy.cfg.streams},
+            qpos, images = act.preprocess(obs["qpos"][None], {n: obs["images"][n][None] for n in policy.cfg.streams},
                                             stats)
             direct = policy(qpos, images, future=future)["a_hat"][0]
         cached = ev.policy_chunks(policy, [obs], stats, [ev.future_inputs("ifm", encoded, p)])[0]
@@ -184,7 +185,7 @@ def test_batched_rollouts_equal_single_rollouts_bitwise(bench, condition):
     with torch.no_grad():
         if condition in ev.ORACLE_CONDITIONS:
             policy.future.slot_gate.fill_(1.0)                 # the future reaches the actions
-    seed = oracle.load_manifest(data, TASK)["episodes"]["50"]["seed"]
+    seed = storage.load_manifest(data, TASK)["episodes"]["50"]["seed"]
     refs = ([ev.EncodedReference.encode(policy, reference(bench, policy)[0])] * 3
             if condition in ev.ORACLE_CONDITIONS else [None] * 3)
     seeds, horizons = [seed, seed + 1, seed + 2], [4, 2, 4]
@@ -279,7 +280,7 @@ def test_retrieval_never_opens_an_evaluation_demo(bench, monkeypatch):
     """The retrieval provider reads only the checkpoint's training demos: episode 50's own demo stays shut."""
     _, data, runs = bench
     policy, _ = load_policy(bench, "oracle")
-    seeds = {e: oracle.load_manifest(data, TASK)["episodes"][str(e)]["seed"] for e in (0, 50)}
+    seeds = {e: storage.load_manifest(data, TASK)["episodes"][str(e)]["seed"] for e in (0, 50)}
     job = ev.Job(TASK, "oracle@retrieval", 50, seeds[50], "x.pt", "sha-retrieval", "m", MAX_CALLS, data, SIM.to_dict(),
                  future={"provider": "retrieval", "library": [(0, seeds[0])]})
     opened = []
@@ -307,7 +308,7 @@ def test_camera_contract_refused(bench):
 
 def test_wrong_arm_task_preset_demos_or_sizes_refused(bench):
     _, data, runs = bench
-    sha = train.oracle.load_manifest(data, TASK)
+    sha = train.storage.load_manifest(data, TASK)
     afm = ev.checkpoint_path(runs, "smoke", TASK, "oracle")
     assert ev.check_checkpoint(afm, "forced-zero", TASK, "smoke", SIM, sha)["arm"] == "afm"
     with pytest.raises(ValueError, match="checkpoint is for arm 'afm', not 'ifm'"):
@@ -358,9 +359,9 @@ def test_mismatched_mapping_refused(bench, tmp_path):
     # the demos were re-recorded from another seed: the manifest no longer matches the mapping
     other = str(tmp_path / "data")
     shutil.copytree(data, other)
-    manifest = json.load(open(oracle.manifest_path(other, TASK)))
+    manifest = json.load(open(storage.manifest_path(other, TASK)))
     manifest["episodes"]["50"]["seed"] = 1_000_050
-    open(oracle.manifest_path(other, TASK), "w").write(json.dumps(manifest))
+    open(storage.manifest_path(other, TASK), "w").write(json.dumps(manifest))
     with pytest.raises(ValueError, match="episode 50 was evaluated from reset seed 50 but the manifest now says 1000050"):
         ev.check_mapping(results, other, TASK, EVAL, "smoke")
     with pytest.raises(ValueError, match=r"no verified demo for evaluation episode\(s\) 51-53; record them"):
@@ -396,8 +397,8 @@ def test_fig2_reference_strip_shows_four_segment_centres(bench, tmp_path):
     path = str(tmp_path / "fig2.png")
     assert ev.main(["--task", TASK, "--data", data, "--preset", "smoke", "--episodes", "50", "--fig2", path]) == 0
     strip = np.asarray(Image.open(path).convert("RGB"))
-    seed = oracle.load_manifest(data, TASK)["episodes"]["50"]["seed"]
-    ref = oracle.load_reference(data, TASK, 50, seed, cameras=("cam_high",))
+    seed = storage.load_manifest(data, TASK)["episodes"]["50"]["seed"]
+    ref = oracle.load_reference(data, TASK, 50, seed, oracle.OracleConfig(n_future=SMOKE.afm.n_future), ("cam_high",))
     scale, T = 3, ref.n_frames
     tile = ev.gif_frame({n: f[0] for n, f in ref.frames.items()}, ("cam_high",), scale)
     assert strip.shape == (tile.height, 4 * tile.width + 3 * 2 * scale, 3)

@@ -18,6 +18,7 @@ from oracle import (OracleConfig, ReferenceTrajectory, load_reference, rollout_t
                     sample_window)
 
 TASK = "put_shelf"
+CFG = OracleConfig(n_future=100)   # the paper's N (afm.AFMConfig().n_future)
 H = W = 6
 
 
@@ -123,7 +124,7 @@ def test_eq1_degenerate_last_frame(T):
 @pytest.mark.parametrize("tau_ref,T", [(-1, 10), (10, 10), (11, 10), (0, 0)])
 def test_eq1_refuses_bad_indices(tau_ref, T):
     with pytest.raises(ValueError, match="oracle"):
-        sample_window(tau_ref, T)
+        sample_window(tau_ref, T, CFG)
 
 
 def test_config_refuses_n_below_two():
@@ -138,14 +139,14 @@ def test_config_refuses_n_below_two():
 def test_eq2_every_boundary_and_beyond_T():
     T = 5
     expected = [0, 0, 1, 1, 2, 2, 3, 3, 4, 4, 4, 4, 4]                # min(floor(p/2), T-1)
-    assert [rollout_tau_ref(p, T) for p in range(len(expected))] == expected
-    assert rollout_tau_ref(10_000, T) == T - 1
-    assert rollout_tau_ref(0, 1) == 0 and rollout_tau_ref(7, 1) == 0
+    assert [rollout_tau_ref(p, T, CFG) for p in range(len(expected))] == expected
+    assert rollout_tau_ref(10_000, T, CFG) == T - 1
+    assert rollout_tau_ref(0, 1, CFG) == 0 and rollout_tau_ref(7, 1, CFG) == 0
     for p in range(2 * T - 3, 2 * T + 3):                                # around the clamp
-        assert rollout_tau_ref(p, T) == min(p // 2, T - 1)
-    assert rollout_tau_ref(7, 100, OracleConfig(frame_every=3)) == 2
+        assert rollout_tau_ref(p, T, CFG) == min(p // 2, T - 1)
+    assert rollout_tau_ref(7, 100, OracleConfig(n_future=100, frame_every=3)) == 2
     with pytest.raises(ValueError, match="p=-1"):
-        rollout_tau_ref(-1, T)
+        rollout_tau_ref(-1, T, CFG)
 
 
 def test_rollout_window_gathers_the_sampled_frames(tmp_path):
@@ -268,10 +269,10 @@ def corrupt(tmp_path, kind: str) -> tuple[int, int]:
 ])
 def test_pairing_refuses_every_mismatch(tmp_path, kind, error, names):
     data = make_dataset(tmp_path, T=20)
-    load_reference(data, TASK, 50, 1050)                                # intact: accepted
+    load_reference(data, TASK, 50, 1050, CFG)                           # intact: accepted
     episode, seed = corrupt(tmp_path, kind)
     with pytest.raises(error) as info:
-        load_reference(data, TASK, episode, seed)
+        load_reference(data, TASK, episode, seed, CFG)
     message = str(info.value)
     assert names in message and "\n" not in message
     assert any(fix in message for fix in ("record", "re-record", "--data", "mapping"))  # says what to do

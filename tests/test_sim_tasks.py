@@ -13,8 +13,8 @@ import shutil
 import numpy as np
 import pytest
 
-import oracle
 import sim_tasks as st
+import storage
 
 ALL_TASKS = ("put_shelf", "pull_out_key", "lift_bottle", "insert_hdmi", "insert_hole", "insert_tube", "lift_can")
 TWO_CAMERA_TASKS = ("insert_tube", "lift_can")
@@ -147,7 +147,7 @@ def test_recorder_writes_the_layout_resumes_and_refuses_truncated_files(tmp_path
     stats = st.record("lift_bottle", [0], out, sim, workers=1)
     assert stats["recorded"] == 1 and stats["first_try"] == 1
     path = os.path.join(out, "lift_bottle", "episode_0.hdf5")
-    ep = st.load_episode(path)
+    ep = storage.read_episode(path)
     T, P = len(ep["qpos"]), len(ep["action_calls"])
     assert T == -(-P // 2) and ep["qpos"].shape == (T, 8) and ep["qpos"].dtype == np.float32
     assert ep["action"].shape == (T, 8) and ep["action_calls"].dtype == np.float32
@@ -163,7 +163,7 @@ def test_recorder_writes_the_layout_resumes_and_refuses_truncated_files(tmp_path
         manifest = json.load(f)
     row = manifest["episodes"]["0"]
     assert row["seed"] == 0 and row["attempts"] == 1 and row["verified"] and row["frames"] == T
-    assert row["sha256"] == oracle.file_sha256(path) and row["calls"] == P
+    assert row["sha256"] == storage.file_sha256(path) and row["calls"] == P
     assert not [n for n in os.listdir(os.path.dirname(path)) if n.endswith(".tmp")]
 
     again = st.record("lift_bottle", [0], out, sim, workers=1)       # finished episodes are skipped
@@ -174,15 +174,15 @@ def test_recorder_writes_the_layout_resumes_and_refuses_truncated_files(tmp_path
     with open(broken, "r+b") as f:
         f.truncate(os.path.getsize(broken) // 2)
     with pytest.raises(ValueError) as err:
-        st.load_episode(broken)
+        storage.read_episode(broken)
     assert "broken.hdf5" in str(err.value) and "\n" not in str(err.value)
     with pytest.raises(FileNotFoundError):
-        st.load_episode(str(tmp_path / "missing.hdf5"))
+        storage.read_episode(str(tmp_path / "missing.hdf5"))
 
 
 def test_manifest_of_another_configuration_is_refused(tmp_path):
     out = str(tmp_path)
-    st.write_manifest(out, {"task": "lift_can", "predicate_version": st.TASKS["lift_can"].predicate_version,
+    storage.write_manifest(out, {"task": "lift_can", "predicate_version": st.TASKS["lift_can"].predicate_version,
                             "sim_config": st.SimConfig(image_size=(32, 32)).to_dict(), "episodes": {}})
     with pytest.raises(ValueError, match="sim_config"):
         st.read_manifest(out, "lift_can", st.SimConfig())

@@ -15,6 +15,7 @@ import pytest
 
 import oracle
 import sim_tasks as st
+import storage
 from conftest import write_demo_folder
 from tests import audit
 
@@ -202,8 +203,8 @@ def test_identical_content_gives_identical_files(tmp_path, envs):
     st.write_episode(a, ep, 0, env.sim, env.task)
     time.sleep(1.1)                                                   # HDF5 stamps times in whole seconds
     st.write_episode(b, ep, 0, env.sim, env.task)
-    assert oracle.file_sha256(a) == oracle.file_sha256(b)
-    np.testing.assert_array_equal(st.load_episode(a)["action_calls"], ep.action_calls)
+    assert storage.file_sha256(a) == storage.file_sha256(b)
+    np.testing.assert_array_equal(storage.read_episode(a)["action_calls"], ep.action_calls)
 
 
 def test_stale_temp_files_are_removed_and_a_rehashed_truncated_file_is_re_recorded(tmp_path, capsys):
@@ -217,8 +218,8 @@ def test_stale_temp_files_are_removed_and_a_rehashed_truncated_file_is_re_record
     with open(path, "r+b") as f:
         f.truncate(os.path.getsize(path) // 2)
     manifest = st.read_manifest(out, "lift_bottle", st.SimConfig())
-    manifest["episodes"]["0"]["sha256"] = oracle.file_sha256(path)    # someone "fixed" the hash
-    st.write_manifest(out, manifest)
+    manifest["episodes"]["0"]["sha256"] = storage.file_sha256(path)    # someone "fixed" the hash
+    storage.write_manifest(out, manifest)
     again = st.record("lift_bottle", [0], out, st.SimConfig(), workers=1)
     assert again["recorded"] == 1 and not os.path.exists(stale)
     assert "removed 1 temp file" in capsys.readouterr().out
@@ -250,5 +251,5 @@ def test_hint_after_a_missing_demo_names_the_preset(tmp_path):
         train.load_demos(data, "put_shelf", [0, 1], smoke)
     assert "episode 1" in str(err.value) and "--preset smoke" in str(err.value)
     with pytest.raises(ValueError) as err:                            # the oracle's pairing: the manifest's sizes
-        oracle.load_reference(data, "put_shelf", 1, 1001)
+        oracle.load_reference(data, "put_shelf", 1, 1001, oracle.OracleConfig(n_future=smoke.afm.n_future))
     assert "--image-size 32 32 --tactile-size 32 32" in str(err.value)

@@ -13,7 +13,9 @@ import torch
 
 import act
 import evaluate as ev
+import oracle
 import sim_tasks
+import storage
 import train
 from conftest import write_demo_folder
 
@@ -41,7 +43,7 @@ def test_baseline_checkpoint_carries_its_provenance(trained):
     assert ckpt["step"] == SMOKE.act_steps
     assert ckpt["data"]["train_episodes"] == EPISODES and len(ckpt["data"]["demos_sha256"]) == 64
     assert ckpt["code_version"] == train.code_version()
-    assert ckpt["act_config"]["hidden_dim"] == SMOKE.hidden and ckpt["preset_config"]["name"] == "smoke"
+    assert ckpt["act_config"]["hidden_dim"] == SMOKE.act.hidden_dim and ckpt["preset_config"]["name"] == "smoke"
     # normalisation comes from the training split only: recompute it from the files
     demos, _ = train.load_demos(data, TASK, EPISODES, SMOKE)
     np.testing.assert_allclose(ckpt["norm"]["action_mean"], train.norm_stats(demos)["action_mean"], rtol=1e-6)
@@ -53,7 +55,7 @@ def test_afm_family_trains_from_the_baseline_and_logs_diagnostics(trained):
     final = train.train("afm", TASK, SMOKE, data, runs, episodes=EPISODES, log=lambda *_: None)
     ckpt = train.load_checkpoint(final, "afm", TASK, "smoke")
     base_ckpt = train.load_checkpoint(base, "act")
-    assert ckpt["baseline_sha256"] == train.oracle.file_sha256(base) and base_ckpt["baseline_sha256"] is None
+    assert ckpt["baseline_sha256"] == train.storage.file_sha256(base) and base_ckpt["baseline_sha256"] is None
     # the frozen current encoders are exactly the baseline's after training
     for k, v in base_ckpt["model"].items():
         if k.startswith(("current_cams.", "current_tacs.", "state_proj.")):
@@ -69,19 +71,19 @@ def test_param_groups_schedule_and_clipping_follow_the_paper():
     paper = train.PRESETS["paper"]
     model = act.ACTPolicy.from_baseline(act.ACTPolicy(train.act_config(SMOKE, TASK), "act"), "afm",
                                         train.afm_config(SMOKE, "afm"))
-    opt, sched = train.build_optimizer(model, paper, "afm", total=paper.afm_steps)
+    opt, sched = train.build_optimizer(model, train.stage(paper, "afm"))
     groups = {g["name"]: g for g in opt.param_groups}
     assert (groups["default"]["lr"], groups["default"]["weight_decay"]) == (1e-5, 1e-4)
     assert (groups["gates"]["lr"], groups["gates"]["weight_decay"]) == (1e-3, 0.0)
     assert len(groups["gates"]["params"]) == 4                  # 12 slot gates (one tensor) + three g_m
     frozen = {id(p) for m in model.frozen_modules() for p in m.parameters()}
     assert frozen and not frozen & {id(p) for g in opt.param_groups for p in g["params"]}
-    lambdas = train.lr_lambdas(paper, "afm", opt.param_groups, total=2000)
+    lambdas = train.lr_lambdas(train.stage(paper, "afm", steps=2000), opt.param_groups)
     for g, f in zip(opt.param_groups, lambdas):
         assert f(0) == 1.0
         assert g["lr"] * f(2000) == pytest.approx(1e-6)          # cosine to 1e-6 for both groups
         assert g["lr"] * f(1000) == pytest.approx(1e-6 + (g["lr"] - 1e-6) / 2)
-    assert train.lr_lambdas(paper, "act", opt.param_groups, total=4000)[0](3999) == 1.0   # baseline: constant
+    assert train.lr_lambdas(train.stage(paper, "act"), opt.param_groups)[0](3999) == 1.0   # baseline: constant
     for p in model.parameters():
         p.grad = torch.full_like(p, 10.0) if p.requires_grad else None
     before = train.optimizer_step(opt, sched, clip=1.0)
@@ -94,16 +96,16 @@ def uninterrupted_and_resumed(arm: str, preset, data: str, root, monkeypatch) ->
     resumed, in root/cut."""
     quiet = dict(episodes=EPISODES, log=lambda *_: None)
     full = train.train(arm, TASK, preset, data, str(root / "full"), **quiet)
-    real_save = train.atomic_save
+    real_save = train.save_checkpoint
 
     def save_then_die(obj, path):
         real_save(obj, path)
         if obj.get("step") == 2 and path.endswith("resume.pt"):
             raise KeyboardInterrupt
-    monkeypatch.setattr(train, "atomic_save", save_then_die)
+    monkeypatch.setattr(train, "save_checkpoint", save_then_die)
     with pytest.raises(KeyboardInterrupt):
         train.train(arm, TASK, preset, data, str(root / "cut"), **quiet)
-    monkeypatch.setattr(train, "atomic_save", real_save)
+    monkeypatch.setattr(train, "save_checkpoint", real_save)
     return full, train.train(arm, TASK, preset, data, str(root / "cut"), resume=True, **quiet)
 
 
@@ -146,10 +148,10 @@ def test_batches_are_keyed_by_step_and_split_across_processes():
     assert a == train.step_items(demos, seed=3, step=11, count=16)
     assert a != train.step_items(demos, seed=3, step=12, count=16)
     assert all(0 <= t < demos[i].T for i, t in a)
-    assert train.batch_layout(train.PRESETS["paper"], "afm", world=1) == (1, 16)
-    assert train.batch_layout(train.PRESETS["paper"], "afm", world=2) == (1, 8)
+    assert train.batch_layout(train.stage(train.PRESETS["paper"], "afm"), world=1) == (1, 16)
+    assert train.batch_layout(train.stage(train.PRESETS["paper"], "afm"), world=2) == (1, 8)
     with pytest.raises(ValueError, match="cannot be split"):
-        train.batch_layout(train.PRESETS["paper"], "afm", world=3)
+        train.batch_layout(train.stage(train.PRESETS["paper"], "afm"), world=3)
 
 
 def test_chunk_targets_start_at_the_frames_policy_call(trained):
@@ -160,7 +162,7 @@ def test_chunk_targets_start_at_the_frames_policy_call(trained):
     d = demos[0]
     t = d.T - 3
     batch = train.make_batch(demos, [(0, t)], ("cam_high", "tac_left", "tac_right"), stats, chunk=10,
-                             ocfg=train.oracle.OracleConfig(n_future=4))
+                             ocfg=oracle.OracleConfig(n_future=4))
     valid = 2 * d.T - 2 * t                                      # calls left after call 2t
     np.testing.assert_array_equal(batch["actions"][0, :valid].numpy(), d.action_calls[2 * t:])
     assert batch["is_pad"][0].tolist() == [False] * valid + [True] * (10 - valid)
@@ -198,19 +200,19 @@ def test_frozen_future_encoders_are_encoded_once_and_stay_frozen(trained, tmp_pa
     model = act.ACTPolicy.from_baseline(train.policy_from_checkpoint(train.load_checkpoint(base)), "afm",
                                         train.afm_config(frozen, "afm")).eval()
     torch.nn.init.constant_(model.future.slot_gate, 0.5)          # open the gates so slots reach the actions
-    ocfg = train.oracle.OracleConfig(n_future=frozen.n_future)
+    ocfg = oracle.OracleConfig(n_future=frozen.afm.n_future)
     stats = {k: np.asarray(v, np.float32) for k, v in train.load_checkpoint(base)["norm"].items()}
     items = [(0, 0), (1, 5)]
     streams = model.cfg.streams
     with torch.no_grad():
-        by_image = train.make_batch(demos, items, streams, stats, frozen.chunk, ocfg)
-        by_feature = train.make_batch(demos, items, streams, stats, frozen.chunk, ocfg,
+        by_image = train.make_batch(demos, items, streams, stats, frozen.act.chunk_size, ocfg)
+        by_feature = train.make_batch(demos, items, streams, stats, frozen.act.chunk_size, ocfg,
                                       train.encode_demos(model, demos))
         a = model(by_image["qpos"], by_image["images"], future=by_image["future"])["a_hat"]
         b = model(by_feature["qpos"], by_feature["images"], future_streams=by_feature["future_streams"])["a_hat"]
     torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-5)
     with torch.no_grad():                                          # the current tokens cached per frame, too
-        by_cache = train.make_batch(demos, items, streams, stats, frozen.chunk, ocfg, train.encode_demos(model, demos),
+        by_cache = train.make_batch(demos, items, streams, stats, frozen.act.chunk_size, ocfg, train.encode_demos(model, demos),
                                     train.encode_current_demos(model, demos))
         c = model(by_cache["qpos"], by_cache["images"], future_streams=by_cache["future_streams"],
                   current=by_cache["current"])["a_hat"]
@@ -256,7 +258,8 @@ def test_group_norm_backbones_build_train_and_stay_frozen_in_the_afm_family(trai
     train, and the AFM family keeps its current encoders (GroupNorm included) exactly the baseline's."""
     data, _, _ = trained
     gn = train.override(SMOKE, ["backbone_norm=group"])
-    assert gn.backbone_norm == "group" and train.deviations(gn)["backbone_norm"] == ("frozen_bn", "group")
+    assert gn == train.override(SMOKE, ["act.backbone_norm=group"])          # bare or qualified: one field
+    assert gn.act.backbone_norm == "group" and train.deviations(gn)["act.backbone_norm"] == ("frozen_bn", "group")
     base = train.train("act", TASK, gn, data, str(tmp_path), episodes=EPISODES, log=lambda *_: None)
     ckpt = train.load_checkpoint(base, "act", TASK, "smoke")
     model = train.policy_from_checkpoint(ckpt)

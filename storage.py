@@ -1,0 +1,179 @@
+"""On-disk formats, defined once: the demo files and their manifest (SPEC section 5), atomic writes.
+
+The recorder (`sim_tasks.py`), the oracle, training and evaluation read and
+write demos only through this module:
+
+    DATA/<task>/manifest.json       {"task", "predicate_version", "sim_config", "episodes": {"<e>": row}}
+    DATA/<task>/episode_<e>.hdf5    observations/qpos (T, 8), observations/images/<stream> (T, H, W, 3) uint8,
+                                    action (T, 8), action_calls (P, 8), attributes (task, episode, seed, ...)
+
+A manifest row is a demo only when it is a replay-verified success
+(`is_verified`); its `sha256` pins the file's bytes. Files are written
+atomically (`atomic_write`) and without HDF5 timestamps, so the same content
+gives the same bytes and the same sha256. It imports no other module of the
+project: every other module may import it.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import tempfile
+from typing import Callable, Sequence
+
+import h5py
+import numpy as np
+
+
+def atomic_write(path: str, write: Callable[[str], None]) -> None:
+    """write(tmp) into a temp file beside `path`, then rename: readers never see half a file."""
+    folder = os.path.dirname(os.path.abspath(path))
+    os.makedirs(folder, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=folder, prefix=os.path.basename(path) + ".", suffix=".tmp")
+    os.close(fd)
+    try:
+        write(tmp)
+        os.chmod(tmp, 0o644)                      # mkstemp makes 0600; demos and results are meant to be shared
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+
+
+def atomic_write_bytes(path: str, data: bytes) -> None:
+    def write(tmp: str) -> None:
+        with open(tmp, "wb") as f:
+            f.write(data)
+    atomic_write(path, write)
+
+
+def file_sha256(path: str) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def record_hint(task: str, episodes: str = "E", preset: str | None = None, sim_config: dict | None = None) -> str:
+    """The fix every refusal ends with: re-run the recorder for what is missing, at the image sizes of the
+    preset or, without one, of the manifest's recorded sim_config (the recorder's defaults are the cpu preset's)."""
+    flags = f" --preset {preset}" if preset else ""
+    if not preset and sim_config and "image_size" in sim_config:
+        tac = sim_config.get("tactile")
+        flags = " --image-size {} {}".format(*sim_config["image_size"])
+        flags += " --tactile-size {} {}".format(*tac["size"]) if isinstance(tac, dict) and "size" in tac else ""
+    return f"record it with `python sim_tasks.py --task {task} --episodes {episodes}{flags} --out DATA`"
+
+
+# ----------------------------------------------------------------------------- the manifest
+
+def manifest_path(data_dir: str, task: str) -> str:
+    return os.path.join(data_dir, task, "manifest.json")
+
+
+def episode_path(data_dir: str, task: str, episode: int, row: dict | None = None) -> str:
+    """The file of `episode`: the row's `file` when it names one, else episode_<e>.hdf5."""
+    return os.path.join(data_dir, task, (row or {}).get("file") or f"episode_{episode}.hdf5")
+
+
+def is_verified(row: dict | None) -> bool:
+    """A manifest row is a demo only if the expert succeeded and the replay verified it."""
+    return bool(row) and row.get("success") is True and row.get("verified") is True
+
+
+def load_manifest(data_dir: str, task: str) -> dict:
+    """Read and sanity-check DATA/<task>/manifest.json; one-line refusals naming the file."""
+    path = manifest_path(data_dir, task)
+    if not os.path.isfile(path):
+        raise FileNotFoundError(f"{path}: no manifest for task {task!r}; " + record_hint(task))
+    try:
+        with open(path) as f:
+            manifest = json.load(f)
+    except (OSError, ValueError) as err:  # JSONDecodeError and UnicodeDecodeError are ValueErrors
+        raise ValueError(f"{path}: not valid JSON ({err}); delete it and " + record_hint(task)) from None
+    if not isinstance(manifest, dict) or not isinstance(manifest.get("episodes"), dict):
+        raise ValueError(f"{path}: no 'episodes' table; delete it and " + record_hint(task))
+    if manifest.get("task") != task:
+        raise ValueError(f"{path}: manifest is for task {manifest.get('task')!r}, not {task!r}; "
+                         "point --data at the right folder")
+    return manifest
+
+
+def verified_episodes(manifest: dict) -> set[int]:
+    return {int(e) for e, row in manifest["episodes"].items() if is_verified(row)}
+
+
+def write_manifest(data_dir: str, manifest: dict) -> None:
+    atomic_write_bytes(manifest_path(data_dir, manifest["task"]),
+                       json.dumps(manifest, indent=1, sort_keys=True).encode())
+
+
+# ----------------------------------------------------------------------------- episode files
+
+def _untimed_hdf5(path: str) -> h5py.File:
+    """A new HDF5 file whose root records no creation/modification times.
+
+    HDF5 stamps every object's header with times by default, so re-recording
+    the same demo would change its sha256 and make training and evaluation
+    refuse good checkpoints. Datasets take track_times=False; the root and the
+    groups need it on their creation property lists (`_untimed_group`).
+    """
+    fcpl = h5py.h5p.create(h5py.h5p.FILE_CREATE)
+    fcpl.set_obj_track_times(False)
+    order = h5py.h5p.CRT_ORDER_TRACKED | h5py.h5p.CRT_ORDER_INDEXED     # as h5py's track_order=True
+    fcpl.set_link_creation_order(order)
+    fcpl.set_attr_creation_order(order)
+    return h5py.File(h5py.h5f.create(path.encode(), h5py.h5f.ACC_TRUNC, fcpl=fcpl))
+
+
+def _untimed_group(parent, name: str) -> h5py.Group:
+    gcpl = h5py.h5p.create(h5py.h5p.GROUP_CREATE)
+    gcpl.set_obj_track_times(False)
+    return h5py.Group(h5py.h5g.create(parent.id, name.encode(), gcpl=gcpl))
+
+
+def write_episode(path: str, qpos: np.ndarray, images: dict[str, np.ndarray], action: np.ndarray,
+                  action_calls: np.ndarray, attrs: dict) -> None:
+    """One episode file in the layout above (images gzip-4, one frame per chunk); no timestamps anywhere."""
+    def write(tmp: str) -> None:
+        with _untimed_hdf5(tmp) as f:
+            obs = _untimed_group(f, "observations")
+            obs.create_dataset("qpos", data=qpos, track_times=False)
+            group = _untimed_group(obs, "images")
+            for name, frames in images.items():
+                group.create_dataset(name, data=frames, chunks=(1, *frames.shape[1:]), compression="gzip",
+                                     compression_opts=4, track_times=False)
+            f.create_dataset("action", data=action, track_times=False)
+            f.create_dataset("action_calls", data=action_calls, track_times=False)
+            for k, v in attrs.items():
+                f.attrs[k] = v
+    atomic_write(path, write)
+
+
+def read_episode(path: str, streams: Sequence[str] | None = None, arrays: bool = True) -> dict:
+    """Read an episode file: 'attrs' (plain Python values), 'frames' and 'calls' (counts; None where the
+    file has no qpos / action_calls), 'images' (`streams`, default all; a missing one is absent) and, with
+    `arrays`, 'qpos', 'action', 'action_calls'.
+
+    One-line errors for a missing, truncated or foreign file (HDF5 refuses a
+    truncated file at open, so even a rehashed broken file is caught here).
+    """
+    if not os.path.isfile(path):
+        raise FileNotFoundError(f"{path}: no such episode file; record it with "
+                                "`python sim_tasks.py --task TASK --episodes E`")
+    try:
+        with h5py.File(path, "r") as f:
+            group = f["observations/images"]
+            names = list(group) if streams is None else [n for n in streams if n in group]
+            out = {"attrs": {k: v.item() if isinstance(v, np.generic) else v for k, v in f.attrs.items()},
+                   "frames": f["observations/qpos"].shape[0] if "observations/qpos" in f else None,
+                   "calls": f["action_calls"].shape[0] if "action_calls" in f else None,
+                   "images": {n: group[n][()] for n in names}}
+            if arrays:
+                out |= {"qpos": f["observations/qpos"][()], "action": f["action"][()],
+                        "action_calls": f["action_calls"][()]}
+    except (OSError, KeyError) as err:
+        raise ValueError(f"{path}: unreadable or truncated episode HDF5 ({str(err).splitlines()[0]}); "
+                         "delete it and re-record the demo") from None
+    return out

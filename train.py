@@ -628,7 +628,9 @@ def fit(st: Stage, preset: Preset, model: act.ACTPolicy, optimizer, scheduler, d
     resume.pt every ckpt_every steps."""
     net = model
     if dd.world > 1:
-        net = torch.nn.parallel.DistributedDataParallel(model, find_unused_parameters=st.arm == "zero-train")
+        # Zero-Train has future modules but never reads a future: its future encoders get no gradient
+        net = torch.nn.parallel.DistributedDataParallel(
+            model, find_unused_parameters=st.from_baseline and not st.reads_future)
     micro, accum = batch_layout(st, dd.world)
     ocfg = oracle.OracleConfig(n_future=model.afm_cfg.n_future) if st.reads_future else None
     streams = model.cfg.streams

@@ -136,9 +136,9 @@ WHY = {  # printed beside each deviation when a run starts
     "act.hidden_dim": "transformer cost on CPU (encoder layers, heads, chunk kept)",
     "act.dim_feedforward": "transformer cost on CPU",
     "act.dec_layers": "the public ACT code reads the first decoder layer's output, so its baseline computes one; "
-                      "far cheaper on CPU (dev ablation: 9/30 vs 6/30)",
+                      "far cheaper on CPU (dev: Put Shelf 9/30 vs 6/30, but Insert Hole 0/20 vs 11/20; under revision)",
     "act.backbone_norm": "from random weights frozen batch norm normalises nothing; GroupNorm does (Diffusion "
-                         "Policy; dev ablation: 11/30 vs 6/30)",
+                         "Policy; dev: Put Shelf 11/30 vs 6/30, but Insert Hole 3/20 vs 11/20; under revision)",
     "train_future_encoders": "their backward dominates AFM cost; frozen copies are encoded once per frame",
     "act_steps": "CPU budget: 1800 x 32 = 57.6k samples (the paper's 256k) fit 40 min a task on 2 cores",
     "act_batch": "CPU budget: 32 trains more samples per second than 8 (dev ablation: 10/30 vs 6/30)",

@@ -112,11 +112,13 @@ PRESETS: dict[str, Preset] = {
     "paper": PAPER,
     # 2-core laptop: same protocol; smaller frames and width, smaller step
     # budgets (measured in the README's cost table), and the baseline recipe
-    # chosen on development episodes (reports/cpu/ablation/): GroupNorm, one
-    # decoder layer, batch 32 x 1800 steps (0.79 s/step, under 40 min a task).
+    # chosen on development episodes of Put Shelf and Insert Hole
+    # (reports/cpu/ablation/): batch 32 x 1800 steps, ACT's frozen batch norm
+    # and seven decoder layers kept (GroupNorm and one decoder layer each won
+    # on Put Shelf and lost on Insert Hole; 1.04 s/step).
     "cpu": dataclasses.replace(
         PAPER, name="cpu", image_size=sim_tasks.PRESET_SIZES["cpu"][0], tactile_size=sim_tasks.PRESET_SIZES["cpu"][1],
-        act=act.ACTConfig(hidden_dim=128, dim_feedforward=512, dec_layers=1, backbone_norm="group"),
+        act=act.ACTConfig(hidden_dim=128, dim_feedforward=512),
         train_future_encoders=False, act_steps=1800, act_batch=32, act_lr=1e-4, afm_steps=500, micro_batch=16,
         lr=1e-4, gate_lr=4e-3, diag_every=50, ckpt_every=100),
     # tests only: seconds per run
@@ -136,12 +138,14 @@ WHY = {  # printed beside each deviation when a run starts
     "act.hidden_dim": "transformer cost on CPU (encoder layers, heads, chunk kept)",
     "act.dim_feedforward": "transformer cost on CPU",
     "act.dec_layers": "the public ACT code reads the first decoder layer's output, so its baseline computes one; "
-                      "far cheaper on CPU (dev: Put Shelf 9/30 vs 6/30, but Insert Hole 0/20 vs 11/20; under revision)",
+                      "far cheaper on CPU, but not the cpu preset (dev: Put Shelf 9/30 vs 6/30, Insert Hole 0/20 "
+                      "vs 11/20)",
     "act.backbone_norm": "from random weights frozen batch norm normalises nothing; GroupNorm does (Diffusion "
-                         "Policy; dev: Put Shelf 11/30 vs 6/30, but Insert Hole 3/20 vs 11/20; under revision)",
+                         "Policy), but not the cpu preset (dev: Put Shelf 11/30 vs 6/30, Insert Hole 3/20 vs 11/20)",
     "train_future_encoders": "their backward dominates AFM cost; frozen copies are encoded once per frame",
-    "act_steps": "CPU budget: 1800 x 32 = 57.6k samples (the paper's 256k) fit 40 min a task on 2 cores",
-    "act_batch": "CPU budget: 32 trains more samples per second than 8 (dev ablation: 10/30 vs 6/30)",
+    "act_steps": "CPU budget: 1800 x 32 = 57.6k samples (the paper's 256k), 32 min for a one-camera task on 2 cores",
+    "act_batch": "CPU budget: 32 trains more samples per second than 8 (dev: Put Shelf 10/30 vs 6/30, Insert "
+                 "Hole 12/20 vs 11/20)",
     "act_lr": "backbones start random here (no pretrained weights offline) and train fewer steps",
     "afm_steps": "CPU budget",
     "micro_batch": "memory only: the effective batch is unchanged",

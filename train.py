@@ -115,7 +115,7 @@ PRESETS: dict[str, Preset] = {
     # chosen on development episodes of Put Shelf and Insert Hole
     # (reports/cpu/ablation/): batch 32 x 1800 steps, ACT's frozen batch norm
     # and seven decoder layers kept (GroupNorm and one decoder layer each won
-    # on Put Shelf and lost on Insert Hole; 1.04 s/step).
+    # on Put Shelf and lost on Insert Hole; 0.98 s/step by --bench).
     "cpu": dataclasses.replace(
         PAPER, name="cpu", image_size=sim_tasks.PRESET_SIZES["cpu"][0], tactile_size=sim_tasks.PRESET_SIZES["cpu"][1],
         act=act.ACTConfig(hidden_dim=128, dim_feedforward=512),
@@ -143,9 +143,9 @@ WHY = {  # printed beside each deviation when a run starts
     "act.backbone_norm": "from random weights frozen batch norm normalises nothing; GroupNorm does (Diffusion "
                          "Policy), but not the cpu preset (dev: Put Shelf 11/30 vs 6/30, Insert Hole 3/20 vs 11/20)",
     "train_future_encoders": "their backward dominates AFM cost; frozen copies are encoded once per frame",
-    "act_steps": "CPU budget: 1800 x 32 = 57.6k samples (the paper's 256k), 32 min for a one-camera task on 2 cores",
+    "act_steps": "CPU budget: 1800 x 32 = 57.6k samples (the paper's 256k): 33 min a task with one camera, 42 with two",
     "act_batch": "CPU budget: 32 trains more samples per second than 8 (dev: Put Shelf 10/30 vs 6/30, Insert "
-                 "Hole 12/20 vs 11/20)",
+                 "Hole 12/20 vs 11/20, Lift Can 15/20 vs 3/20)",
     "act_lr": "backbones start random here (no pretrained weights offline) and train fewer steps",
     "afm_steps": "CPU budget",
     "micro_batch": "memory only: the effective batch is unchanged",

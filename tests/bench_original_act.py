@@ -39,7 +39,7 @@ STATE_DIM = 14   # ACT's detr_vae.build hard-codes a 14-dim state and action
 CAMERAS = ("cam0", "cam1", "cam2")
 
 
-def original_act(repo: str, chunk: int, cfg: act.ACTConfig):
+def original_act(repo: str, cfg: act.ACTConfig):
     """ACT's DETRVAE, its loss and its optimizer, built from the clone at `repo`."""
     for path in (repo, os.path.join(repo, "detr")):
         if not os.path.isdir(path):
@@ -55,7 +55,7 @@ def original_act(repo: str, chunk: int, cfg: act.ACTConfig):
     act_backbone.is_main_process = lambda: False        # pretrained=False: no download
     args = argparse.Namespace(
         hidden_dim=cfg.hidden_dim, dim_feedforward=cfg.dim_feedforward, enc_layers=cfg.enc_layers,
-        dec_layers=cfg.dec_layers, nheads=cfg.n_heads, num_queries=chunk, dropout=cfg.dropout,
+        dec_layers=cfg.dec_layers, nheads=cfg.n_heads, num_queries=cfg.chunk_size, dropout=cfg.dropout,
         camera_names=list(CAMERAS), backbone="resnet18", dilation=False, position_embedding="sine",
         lr_backbone=1e-5, lr=1e-5, weight_decay=1e-4, pre_norm=False, masks=False)
     model = detr_vae.build(args)
@@ -134,7 +134,7 @@ def main(argv: list[str] | None = None) -> int:
     inputs = (qpos, images, actions, is_pad)
     torch.manual_seed(0)
     try:
-        ref_model, ref_step = original_act(a.act_repo, cfg.chunk_size, cfg)
+        ref_model, ref_step = original_act(a.act_repo, cfg)
     except FileNotFoundError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

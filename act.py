@@ -70,6 +70,7 @@ class ACTConfig:
     camera_weights: str | None = None   # torchvision resnet18 state_dict read when a baseline is built; None = random
     tactile_weights: str | None = None  # UniVTAC uses tactile-reconstruction weights; we have none: random
     backbone_norm: str = "frozen_bn"    # ResNet-18 normalisation: ACT's FrozenBatchNorm2d, or "group" (GroupNorm)
+    camera_stride: int = 32             # camera trunk output stride: 32 = ResNet-18 (2x2 tokens at 64x64), 16 = 4x4
 
     def __post_init__(self) -> None:
         self.cameras, self.tactile = tuple(self.cameras), tuple(self.tactile)   # JSON round trips give lists
@@ -91,6 +92,9 @@ class ACTConfig:
             raise ValueError("ACTConfig.cameras is empty: give at least one camera, e.g. ('cam_high',)")
         if self.backbone_norm not in BACKBONE_NORMS:
             raise ValueError(f"ACTConfig.backbone_norm={self.backbone_norm!r}: use one of {', '.join(BACKBONE_NORMS)}")
+        if self.camera_stride not in (16, 32):
+            raise ValueError(f"ACTConfig.camera_stride={self.camera_stride}: use 32 (ResNet-18 as it is) or 16 "
+                             "(layer4 without its stride: 4x the camera tokens)")
         names = self.cameras + self.tactile
         if len(set(names)) != len(names):
             raise ValueError(f"ACTConfig stream names must be distinct, got cameras={self.cameras} "
@@ -126,7 +130,7 @@ def group_norm(channels: int) -> nn.GroupNorm:
 BACKBONE_NORMS = {"frozen_bn": FrozenBatchNorm2d, "group": group_norm}
 
 
-def resnet18_trunk(weights: str | None, norm: str = "frozen_bn") -> nn.Sequential:
+def resnet18_trunk(weights: str | None, norm: str = "frozen_bn", stride: int = 32) -> nn.Sequential:
     """torchvision ResNet-18 up to layer4 (512 channels, stride 32) with frozen batch norm (ACT/DETR).
 
     FrozenBatchNorm2d keeps its statistics and affine as buffers: they never
@@ -136,9 +140,14 @@ def resnet18_trunk(weights: str | None, norm: str = "frozen_bn") -> nn.Sequentia
     stem and layer1 in the baseline too: random low-level filters are no prior
     worth keeping. norm="group" swaps in GroupNorm, which normalises whatever
     the weights (frozen batch norm from random weights normalises nothing);
-    a weights file then loads without its batch-norm statistics.
+    a weights file then loads without its batch-norm statistics. stride=16
+    takes the stride out of layer4's first block (DETR's DC5 dilates instead,
+    which torchvision's BasicBlock does not support): at 64x64 a camera gives
+    a 4x4 token grid instead of 2x2, with the same parameters.
     """
     net = torchvision.models.resnet18(weights=None, norm_layer=BACKBONE_NORMS[norm])
+    if stride == 16:
+        net.layer4[0].conv1.stride = net.layer4[0].downsample[0].stride = (1, 1)
     if weights is not None:
         if not os.path.isfile(weights):
             raise FileNotFoundError(f"backbone weights file {weights!r} not found: give a torchvision resnet18 "
@@ -169,13 +178,13 @@ class ImageNorm(nn.Module):
 class CameraEncoder(nn.Module):
     """ResNet-18 -> 1x1 conv to hidden: spatial tokens (ACT's image path)."""
 
-    def __init__(self, hidden_dim: int, weights: str | None = None, norm: str = "frozen_bn"):
+    def __init__(self, hidden_dim: int, weights: str | None = None, norm: str = "frozen_bn", stride: int = 32):
         super().__init__()
         self.norm = ImageNorm()
-        self.backbone = resnet18_trunk(weights, norm)
+        self.backbone = resnet18_trunk(weights, norm, stride)
         self.proj = nn.Conv2d(512, hidden_dim, kernel_size=1)
 
-    def forward(self, img: Tensor) -> Tensor:             # (B, 3, H, W) -> (B, D, H/32, W/32)
+    def forward(self, img: Tensor) -> Tensor:             # (B, 3, H, W) -> (B, D, H/stride, W/stride)
         return self.proj(self.backbone(self.norm(img)))
 
 
@@ -317,7 +326,8 @@ class ACTPolicy(nn.Module):
         d = cfg.hidden_dim
         build_weights = arm == "act"     # the AFM family gets its encoders from the baseline, not from a file
         self.current_cams = nn.ModuleDict(
-            {n: CameraEncoder(d, cfg.camera_weights if build_weights else None, cfg.backbone_norm) for n in cfg.cameras})
+            {n: CameraEncoder(d, cfg.camera_weights if build_weights else None, cfg.backbone_norm, cfg.camera_stride)
+             for n in cfg.cameras})
         self.current_tacs = nn.ModuleDict(
             {n: TactileEncoder(d, cfg.tactile_weights if build_weights else None, cfg.backbone_norm)
              for n in cfg.tactile})

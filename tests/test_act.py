@@ -56,6 +56,7 @@ def test_config_defaults_are_the_paper_numbers():
     (dict(cameras=()), "cameras is empty"),
     (dict(cameras=("tac_left",)), "distinct"),
     (dict(dec_layers=0), "dec_layers"),
+    (dict(camera_stride=8), "camera_stride"),
 ])
 def test_config_rejects_bad_values(kw, words):
     with pytest.raises(ValueError, match=words):
@@ -98,6 +99,20 @@ def test_architecture_matches_act(baseline):
     assert torch.equal(pos[:4], sine_pos_2d(2, 2, cfg.hidden_dim))
     assert torch.equal(pos[4:], baseline.tactile_pos.weight)
     assert baseline(b["qpos"], b["images"])["a_hat"].shape == (2, cfg.chunk_size, cfg.action_dim)
+
+
+def test_camera_stride_16_gives_four_times_the_camera_tokens_with_the_same_parameters(baseline):
+    """camera_stride=16 (the feature-grid trial): 64x64 -> a 4x4 camera grid and its 2-D sine positions,
+    tactile tokens unchanged, the very same parameter names and shapes (a stride-32 state_dict loads)."""
+    cfg = tiny_cfg(camera_stride=16)
+    fine, b = build(cfg), make_batch(cfg, size=64)
+    q, current, pos = fine.current_memory(b["qpos"], b["images"])
+    assert current.shape == (2, 4 * 4 + 2, cfg.hidden_dim)
+    assert torch.equal(pos[:16], sine_pos_2d(4, 4, cfg.hidden_dim))
+    assert {k: v.shape for k, v in fine.state_dict().items()} == {k: v.shape for k, v in baseline.state_dict().items()}
+    fine.load_state_dict(baseline.state_dict())
+    assert fine.current_tacs["tac_left"].backbone.layer4[0].conv1.stride == (2, 2)     # tactile trunks untouched
+    assert fine(b["qpos"], b["images"], b["actions"], b["is_pad"])["a_hat"].shape == (2, cfg.chunk_size, cfg.action_dim)
 
 
 def test_images_are_imagenet_normalised_inside_the_model(baseline):

@@ -278,6 +278,21 @@ def test_group_norm_backbones_build_train_and_stay_frozen_in_the_afm_family(trai
         train.override(SMOKE, ["no_such_field=1"])
 
 
+def test_camera_stride_16_trains_the_baseline_and_the_afm_family_on_the_finer_grid(trained, tmp_path):
+    """--set camera_stride=16: a named deviation; the baseline trains, and the AFM family's cached current
+    tokens (computed once per frame) carry the 4x finer camera grid through to the actions."""
+    data, _, _ = trained
+    fine = train.override(SMOKE, ["camera_stride=16"])
+    assert fine.act.camera_stride == 16 and train.deviations(fine)["act.camera_stride"] == (32, 16)
+    base = train.train("act", TASK, fine, data, str(tmp_path), episodes=EPISODES, log=lambda *_: None)
+    model = train.policy_from_checkpoint(train.load_checkpoint(base, "act", TASK, "smoke"))
+    h, w = fine.image_size
+    frame = torch.rand(1, 3, h, w)
+    assert model.current_cams["cam_high"](frame).shape[-2:] == (h // 16, w // 16)
+    final = train.train("ifm", TASK, fine, data, str(tmp_path), episodes=EPISODES, log=lambda *_: None)
+    assert torch.load(final, weights_only=False)["act_config"]["camera_stride"] == 16
+
+
 def test_random_shift_is_keyed_by_seed_and_step_and_crops_the_padded_image():
     """DrQ's shift: corners drawn from (seed, step) alone; corner (pad, pad) is the identity, (0, 0) moves the
     image down-right by pad with the border replicated."""

@@ -666,9 +666,10 @@ def fit(st: Stage, preset: Preset, model: act.ACTPolicy, optimizer, scheduler, d
                 (losses["loss"] / accum).backward()
             total += losses["loss"].item() / accum
         lrs = {g["name"]: g["lr"] for g in optimizer.param_groups}     # the lr this step used
-        grad_norm = optimizer_step(optimizer, scheduler, st.clip)
         done = step + 1
-        if dd.main and (done % preset.diag_every == 0 or done == st.steps or done == start + 1):
+        logged = dd.main and (done % preset.diag_every == 0 or done == st.steps or done == start + 1)
+        grad_norm = optimizer_step(optimizer, scheduler, st.clip, measure=logged)
+        if logged:
             record = {"step": done, "loss": total, "grad_norm": grad_norm,
                       "lr": lrs,
                       "sec_per_step": (time.time() - t0) / (done - start), **model.diagnostics(out)}
@@ -680,11 +681,20 @@ def fit(st: Stage, preset: Preset, model: act.ACTPolicy, optimizer, scheduler, d
                                                "scheduler": scheduler.state_dict()}, run.resume)
 
 
-def optimizer_step(optimizer, scheduler, clip: float | None) -> float:
+def optimizer_step(optimizer, scheduler, clip: float | None, measure: bool = True) -> float | None:
     """Clip the global gradient norm (1.0 in the AFM family; the baseline is not clipped), step, advance
-    the schedule. Returns the norm before clipping (logged as grad_norm)."""
+    the schedule. Returns the norm before clipping (logged as grad_norm).
+
+    Unclipped (the baseline), the norm is only a log entry: it is computed when `measure` (a logged step)
+    and skipped otherwise (returns None), which saves a pass over every gradient; clip_grad_norm_ with an
+    infinite bound would also multiply each gradient by 1.0, a second pass that changes no bit.
+    """
     params = [p for g in optimizer.param_groups for p in g["params"]]
-    grad_norm = torch.nn.utils.clip_grad_norm_(params, clip if clip else float("inf")).item()
+    if clip:
+        grad_norm = torch.nn.utils.clip_grad_norm_(params, clip).item()
+    else:
+        grad_norm = torch.nn.utils.get_total_norm([p.grad for p in params if p.grad is not None]).item() \
+            if measure else None
     optimizer.step()
     scheduler.step()
     return grad_norm

@@ -91,6 +91,24 @@ def test_param_groups_schedule_and_clipping_follow_the_paper():
     assert before > 100 and after == pytest.approx(1.0, rel=1e-3)
 
 
+def test_unclipped_baseline_step_skips_the_norm_on_unlogged_steps_and_changes_no_bit():
+    def step(measure: bool | None):
+        torch.manual_seed(0)
+        net = torch.nn.Sequential(torch.nn.Linear(6, 5), torch.nn.Linear(5, 3))
+        opt = torch.optim.AdamW(net.parameters(), lr=1e-3, fused=True)
+        sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: 1.0)
+        net(torch.randn(4, 6)).square().sum().backward()
+        if measure is None:                                   # the old step: clip_grad_norm_ to infinity
+            norm = torch.nn.utils.clip_grad_norm_(list(net.parameters()), float("inf")).item()
+            opt.step()
+        else:
+            norm = train.optimizer_step(opt, sched, clip=None, measure=measure)
+        return norm, [p.detach().clone() for p in net.parameters()]
+    (old_norm, old), (norm, logged), (skipped, unlogged) = step(None), step(True), step(False)
+    assert norm == old_norm > 0 and skipped is None
+    assert all(torch.equal(a, b) and torch.equal(a, c) for a, b, c in zip(old, logged, unlogged))
+
+
 def uninterrupted_and_resumed(arm: str, preset, data: str, root, monkeypatch) -> tuple[str, str]:
     """final.pt of an uninterrupted run in root/full and of a run killed after its step-2 resume.pt and
     resumed, in root/cut."""

@@ -143,7 +143,8 @@ WHY = {  # printed beside each deviation when a run starts
     "act.backbone_norm": "from random weights frozen batch norm normalises nothing; GroupNorm does (Diffusion "
                          "Policy), but not the cpu preset (dev: Put Shelf 11/30 vs 6/30, Insert Hole 3/20 vs 11/20)",
     "act.camera_stride": "64x64 images give ResNet-18 a 2x2 grid, four tokens to place a 3 cm object; stride 16 "
-                         "(layer4 unstrided) gives 4x4 at about the cost of a second layer4 pass",
+                         "(layer4 unstrided) gives 4x4, 3% slower, but not the cpu preset (dev: Put Shelf 9/30 vs "
+                         "6/30, Insert Hole 1/20 vs 11/20, Lift Can 4/20 vs 3/20)",
     "train_future_encoders": "their backward dominates AFM cost; frozen copies are encoded once per frame",
     "act_steps": "CPU budget: 1800 x 32 = 57.6k samples (the paper's 256k): 33 min a task with one camera, 42 with two",
     "act_batch": "CPU budget: 32 trains more samples per second than 8 (dev: Put Shelf 10/30 vs 6/30, Insert "

@@ -139,7 +139,7 @@ WHY = {  # printed beside each deviation when a run starts
     "act.dim_feedforward": "transformer cost on CPU",
     "act.dec_layers": "the public ACT code reads the first decoder layer's output, so its baseline computes one; "
                       "far cheaper on CPU, but not the cpu preset (dev: Put Shelf 9/30 vs 6/30, Insert Hole 0/20 "
-                      "vs 11/20)",
+                      "vs 11/20, Lift Can 12/20 vs 3/20)",
     "act.backbone_norm": "from random weights frozen batch norm normalises nothing; GroupNorm does (Diffusion "
                          "Policy), but not the cpu preset (dev: Put Shelf 11/30 vs 6/30, Insert Hole 3/20 vs 11/20)",
     "act.camera_stride": "64x64 images give ResNet-18 a 2x2 grid, four tokens to place a 3 cm object; stride 16 "

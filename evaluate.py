@@ -1189,7 +1189,7 @@ def bench(tasks: Sequence[str], conditions: Sequence[str], episodes: Sequence[in
                          "success": sum(r.success for r in ran), "calls": calls, "seconds": wall,
                          "calls_per_s": calls / wall, "rollouts_per_hour": 3600 * len(ran) / wall})
     log(f"evaluate.py --bench: preset {cfg.preset}, tasks {','.join(tasks)}, episodes {compact(episodes)}"
-        + (f", --max-calls {cfg.max_calls}" if cfg.max_calls else ""))
+        + (f", --max-calls {cfg.max_calls}" if cfg.max_calls else "") + f", on {train.machine()}")
     log(f"{'condition':<13}{'workers':>8}{'envs':>6}{'rollouts':>10}{'success':>9}{'calls':>7}{'seconds':>9}"
         f"{'calls/s':>9}{'rollouts/h':>12}")
     for r in rows:

@@ -28,6 +28,7 @@ import hashlib
 import json
 import math
 import os
+import platform
 import sys
 import tempfile
 import time
@@ -141,7 +142,8 @@ WHY = {  # printed beside each deviation when a run starts
                       "far cheaper on CPU, but not the cpu preset (dev: Put Shelf 9/30 vs 6/30, Insert Hole 0/20 "
                       "vs 11/20, Lift Can 12/20 vs 3/20)",
     "act.backbone_norm": "from random weights frozen batch norm normalises nothing; GroupNorm does (Diffusion "
-                         "Policy), but not the cpu preset (dev: Put Shelf 11/30 vs 6/30, Insert Hole 3/20 vs 11/20)",
+                         "Policy), but not the cpu preset (dev: Put Shelf 11/30 vs 6/30, Insert Hole 3/20 vs 11/20, "
+                         "Lift Can 4/20 vs 3/20)",
     "act.camera_stride": "64x64 images give ResNet-18 a 2x2 grid, four tokens to place a 3 cm object; stride 16 "
                          "(layer4 unstrided) gives 4x4, 3% slower, but not the cpu preset (dev: Put Shelf 9/30 vs "
                          "6/30, Insert Hole 1/20 vs 11/20, Lift Can 4/20 vs 3/20)",
@@ -736,6 +738,18 @@ def ensure_demos(task: str, preset: Preset, data_dir: str, episodes, workers: in
 BENCH_WARMUP = 3   # first steps of a benchmark excluded (allocator, oneDNN primitive creation)
 
 
+def machine() -> str:
+    """The CPU a benchmark ran on, printed with its figures: s/step is a property of the machine as much as
+    of the code (two 2-core machines of this project differ 1.9-2.6x on the same command, reports/cpu/speed.md)."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            model = next((ln.split(":", 1)[1].strip() for ln in f if ln.startswith("model name")), "")
+    except OSError:
+        model = ""
+    return (f"{model or platform.processor() or platform.machine()} ({os.cpu_count()} cores, "
+            f"torch {torch.backends.cpu.get_cpu_capability()} kernels)")
+
+
 def bench(preset: Preset, task: str, arms: tuple[str, ...], steps: int, log=print) -> dict[str, dict]:
     """Training speed of each arm at `preset`: the real loop of `train` on 2 demos recorded into a temporary
     folder, timed from step BENCH_WARMUP to `steps`. -> arm -> {'sec_per_step', 'samples_per_s', 'batch'}."""
@@ -755,7 +769,7 @@ def bench(preset: Preset, task: str, arms: tuple[str, ...], steps: int, log=prin
             micro, accum = batch_layout(stage(preset, arm), 1)
             out[arm] = {"sec_per_step": sec, "samples_per_s": micro * accum / sec, "batch": micro * accum}
     log(f"train.py --bench: preset {preset.name}, task {task}, steps {BENCH_WARMUP + 1}-{steps} timed, "
-        f"{torch.get_num_threads()} torch threads")
+        f"{torch.get_num_threads()} torch threads, on {machine()}")
     log(f"{'arm':<12}{'batch':>6}{'s/step':>10}{'samples/s':>12}")
     for arm in arms:
         r = out[arm]

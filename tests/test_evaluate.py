@@ -237,6 +237,7 @@ def test_bench_prints_one_row_per_condition_and_setting(bench, capsys):
                     "--conditions", "act,oracle", "--episodes", "0,50", "--envs", "2", "--max-calls", "10"]) == 0
     lines = capsys.readouterr().out.splitlines()
     header = next(i for i, ln in enumerate(lines) if ln.startswith("condition"))
+    assert lines[header - 1].startswith("evaluate.py --bench") and lines[header - 1].endswith(f"on {train.machine()}")
     rows = [ln.split() for ln in lines[header + 1:]]
     assert [(r[0], r[1], r[2]) for r in rows] == [(c, w, e) for c in ("act", "oracle")
                                                   for w, e in (("1", "1"), ("1", "2"), ("2", "1"), ("2", "2"))]

@@ -357,5 +357,6 @@ def test_bench_times_every_arm_on_the_real_loop(capsys):
         assert r["samples_per_s"] == pytest.approx(r["batch"] / r["sec_per_step"])
     printed = capsys.readouterr().out.splitlines()
     assert printed[1].split() == ["arm", "batch", "s/step", "samples/s"] and len(printed) == 2 + len(train.ARMS)
+    assert printed[0].endswith(f"on {train.machine()}") and "cores, torch" in printed[0]   # names its machine
     with pytest.raises(ValueError, match="--steps"):
         train.bench(SMOKE, TASK, ("act",), steps=train.BENCH_WARMUP)

@@ -915,6 +915,7 @@ def init_worker() -> None:
     # One thread per worker: rollouts run side by side (use --workers = cores), and a result does not depend
     # on --workers (the thread count changes the last bits of oneDNN/MKL kernels; the batch size does not).
     torch.set_num_threads(1)
+    train.keep_freed_memory()
 
 
 def file_sha12(path: str) -> str:

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import ctypes
 import functools
 import dataclasses
 import hashlib
@@ -750,6 +751,25 @@ def machine() -> str:
             f"torch {torch.backends.cpu.get_cpu_capability()} kernels)")
 
 
+M_TRIM_THRESHOLD, M_MMAP_THRESHOLD = -1, -3    # glibc's mallopt parameters (<malloc.h>)
+
+
+def keep_freed_memory() -> bool:
+    """Let glibc keep the memory a training step frees, for the next step to reuse.
+
+    By default glibc serves large blocks (above a threshold it raises to at most 32 MiB as it goes) with
+    fresh mmap pages and trims the heap's free top back to the kernel, so every step's activations and
+    gradients are faulted in and zeroed by the kernel again: about 3.0M page faults and 12 s of kernel
+    time in a 25-step Lift Can bench at the cpu preset, 0.9M and 4.5 s with this (reports/cpu/speed.md).
+    A fixed 32 MiB threshold and no trimming (the heap stays at its peak, about what a step holds anyway).
+    Exact: only where memory comes from changes, no value computed in it. Returns False off glibc."""
+    try:
+        libc = ctypes.CDLL("libc.so.6")
+    except OSError:
+        return False
+    return bool(libc.mallopt(M_MMAP_THRESHOLD, 32 << 20)) and bool(libc.mallopt(M_TRIM_THRESHOLD, 2**31 - 1))
+
+
 def bench(preset: Preset, task: str, arms: tuple[str, ...], steps: int, log=print) -> dict[str, dict]:
     """Training speed of each arm at `preset`: the real loop of `train` on 2 demos recorded into a temporary
     folder, timed from step BENCH_WARMUP to `steps`. -> arm -> {'sec_per_step', 'samples_per_s', 'batch'}."""
@@ -862,6 +882,7 @@ def main(argv=None) -> int:
 def run(args: argparse.Namespace) -> None:
     preset = override(PRESETS[args.preset], args.set)
     preset.validate()
+    keep_freed_memory()
     if args.steps is not None and args.steps < 1:
         raise ValueError(f"--steps {args.steps}: must be >= 1")
     if args.workers < 1:

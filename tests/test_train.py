@@ -348,6 +348,24 @@ def test_augmented_baseline_is_deterministic_resumes_exactly_and_evaluates_unshi
         train.override(SMOKE, ["augment_shift=16"]).validate()
 
 
+def test_keeping_freed_memory_changes_no_bit(trained, tmp_path):
+    """train.keep_freed_memory (set by train.py and every rollout worker) moves memory, not values: a
+    baseline trained in a fresh process with it ends bitwise equal to one trained in a process without."""
+    data = trained[0]
+    script = ("import sys, train; assert sys.argv[1] == '0' or train.keep_freed_memory(); "
+              "train.train('act', 'put_shelf', train.PRESETS['smoke'], sys.argv[2], sys.argv[3], "
+              "episodes=[0, 1], log=lambda *_: None)")
+    finals, logs = [], []
+    for keep in ("0", "1"):
+        runs = tmp_path / keep
+        subprocess.run([sys.executable, "-c", script, keep, data, str(runs)], cwd=ROOT, check=True)
+        out = runs / "smoke" / TASK / "act"
+        logs.append([(r["loss"], r["grad_norm"]) for r in map(json.loads, open(out / "log.jsonl"))])
+        finals.append(torch.load(out / "final.pt", weights_only=False)["model"])
+    assert len(logs[0]) > 1 and logs[0] == logs[1]
+    assert finals[0].keys() == finals[1].keys() and all(torch.equal(finals[0][k], finals[1][k]) for k in finals[0])
+
+
 def test_bench_times_every_arm_on_the_real_loop(capsys):
     """train.py --bench at smoke size: one row per arm with positive s/step and samples/s = batch / s/step."""
     rows = train.bench(SMOKE, TASK, train.ARMS, steps=train.BENCH_WARMUP + 1)

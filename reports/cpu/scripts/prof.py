@@ -4,6 +4,7 @@ sys.path.insert(0, os.getcwd())
 import torch, train, act
 from torch.profiler import profile, ProfilerActivity
 task = sys.argv[1]
+train.keep_freed_memory()   # as train.py's loop (since commit b4e52aa)
 preset = train.PRESETS["cpu"]
 demos, _ = train.load_demos("data", task, train.split_episodes(task)["train"], preset)
 norm = train.norm_stats(demos)

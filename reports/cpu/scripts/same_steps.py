@@ -1,0 +1,12 @@
+"""Loss and gradient norm of the first N baseline steps at Lift Can's cpu preset, every step logged; argv[1] = 1
+sets train.keep_freed_memory first, 0 leaves glibc's defaults. Usage: python same_steps.py {0,1} N"""
+import sys, os, json, dataclasses, tempfile
+sys.path.insert(0, os.getcwd())
+import train
+if sys.argv[1] == "1":
+    assert train.keep_freed_memory()
+preset = dataclasses.replace(train.PRESETS["cpu"], diag_every=1, ckpt_every=1000)
+runs = tempfile.mkdtemp()
+train.train("act", "lift_can", preset, "data", runs, steps=int(sys.argv[2]), log=lambda *_: None)
+for r in map(json.loads, open(f"{runs}/cpu/lift_can/act/log.jsonl")):
+    print(r["step"], repr(r["loss"]), repr(r["grad_norm"]))

@@ -1,4 +1,5 @@
-"""torch.profiler over baseline training steps at the cpu preset (batch 32): top ops by self CPU time."""
+"""torch.profiler over baseline training steps at the cpu preset (batch 32): top ops by self CPU time.
+Usage: python prof.py TASK [copies]; with `copies`, which ops call aten::copy_ on the 512x512x3x3 conv weights."""
 import sys, os
 sys.path.insert(0, os.getcwd())
 import torch, train, act
@@ -19,6 +20,18 @@ def one(step):
     model.loss(out, b["actions"], b["is_pad"])["loss"].backward()
     train.optimizer_step(opt, sch, st.clip, measure=False)
 for s in range(3): one(s)
-with profile(activities=[ProfilerActivity.CPU]) as p:
+with profile(activities=[ProfilerActivity.CPU], record_shapes=True) as p:
     for s in range(3, 9): one(s)
-print(p.key_averages().table(sort_by="self_cpu_time_total", row_limit=30, max_name_column_width=45))
+if sys.argv[2:] != ["copies"]:
+    print(p.key_averages().table(sort_by="self_cpu_time_total", row_limit=30, max_name_column_width=45))
+else:
+    from collections import Counter
+    calls, ms = Counter(), Counter()
+    for ev in p.events():
+        if ev.name == "aten::copy_" and ev.input_shapes and ev.input_shapes[0] == [512, 512, 3, 3]:
+            chain, q = [], ev.cpu_parent
+            while q is not None and len(chain) < 4:
+                chain.append(q.name); q = q.cpu_parent
+            calls[" <- ".join(chain)] += 1; ms[" <- ".join(chain)] += ev.self_cpu_time_total / 1e3
+    for k, n in calls.most_common(8):
+        print(f"{n / 6:5.1f} calls/step {ms[k] / 6:8.1f} ms/step  {k}")

@@ -20,7 +20,7 @@ def one(step):
     model.loss(out, b["actions"], b["is_pad"])["loss"].backward()
     train.optimizer_step(opt, sch, st.clip, measure=False)
 for s in range(3): one(s)
-with profile(activities=[ProfilerActivity.CPU], record_shapes=True) as p:
+with profile(activities=[ProfilerActivity.CPU], record_shapes=sys.argv[2:] == ["copies"]) as p:
     for s in range(3, 9): one(s)
 if sys.argv[2:] != ["copies"]:
     print(p.key_averages().table(sort_by="self_cpu_time_total", row_limit=30, max_name_column_width=45))

@@ -586,6 +586,34 @@ def build_policy(st: Stage, task: str, preset: Preset, run: Run, demos_sha: str,
     return model, {k: np.asarray(v, np.float32) for k, v in base["norm"].items()}
 
 
+def conv_weights_in_run_layout(model: act.ACTPolicy, optimizer: torch.optim.Optimizer, preset: Preset) -> None:
+    """Store each baseline convolution weight (and its AdamW moments) in the memory layout torch runs that
+    convolution in, so that it is not copied into that layout at every forward and backward call.
+
+    act.image_tensor permutes HWC frames to CHW without a copy, so the ResNet-18s run channels-last, and torch
+    copied every contiguous weight into that order per call and each weight gradient back; except where a
+    convolution's input is 1x1 (the tactile layer4 at 32x32: such a tensor is both layouts), which torch runs
+    contiguous. One probe forward at the preset's image sizes finds those. 3-6 % of a Lift Can step on an AVX2
+    machine, the same bits (reports/cpu/speed.md). Moments follow their weight because fused AdamW steps a
+    channels-last weight with contiguous moments wrongly, silently (a resume.pt written before this change
+    holds contiguous ones). The AFM family trains no convolution (its ResNet-18s are frozen and cached)."""
+    area: dict[torch.nn.Conv2d, int] = {}
+    hooks = [m.register_forward_pre_hook(lambda m, x: area.__setitem__(m, x[0].shape[-2] * x[0].shape[-1]))
+             for m in model.modules() if isinstance(m, torch.nn.Conv2d)]
+    with torch.no_grad():
+        for encoders, (h, w) in ((model.current_cams, preset.image_size), (model.current_tacs, preset.tactile_size)):
+            for enc in encoders.values():
+                enc(torch.zeros(1, 3, h, w).contiguous(memory_format=torch.channels_last))
+    for hook in hooks:
+        hook.remove()
+    for conv in (c for c, a in area.items() if a > 1):
+        weight, state = conv.weight, optimizer.state.get(conv.weight, {})
+        weight.data = weight.data.contiguous(memory_format=torch.channels_last)
+        for key, v in state.items():
+            if torch.is_tensor(v) and v.shape == weight.shape:
+                state[key] = v.contiguous(memory_format=torch.channels_last)
+
+
 def restore(run: Run, st: Stage, task: str, preset: Preset, model: act.ACTPolicy, optimizer, scheduler,
             log) -> int:
     """With --resume, load resume.pt (model, optimizer, schedule) and return its step; else 0."""
@@ -621,6 +649,8 @@ def train(arm: str, task: str, preset: Preset, data_dir: str, runs: str, seed: i
     model.to(dd.device)
     optimizer, scheduler = build_optimizer(model, st)
     start = restore(run, st, task, preset, model, optimizer, scheduler, log) if resume else 0
+    if not st.from_baseline:
+        conv_weights_in_run_layout(model, optimizer, preset)
     meta = functools.partial(checkpoint_meta, arm, task, preset, model=model, norm=norm, demos_sha=demos_sha,
                              episodes=episodes, baseline_sha=run.baseline_sha)
     fit(st, preset, model, optimizer, scheduler, demos, norm, seed, start, dd, run, meta, log, task)
@@ -691,14 +721,16 @@ def optimizer_step(optimizer, scheduler, clip: float | None, measure: bool = Tru
 
     Unclipped (the baseline), the norm is only a log entry: it is computed when `measure` (a logged step)
     and skipped otherwise (returns None), which saves a pass over every gradient; clip_grad_norm_ with an
-    infinite bound would also multiply each gradient by 1.0, a second pass that changes no bit.
+    infinite bound would also multiply each gradient by 1.0, a second pass that changes no bit. The norm is
+    summed over contiguous copies: the logged figure of contiguous weights, to the last bit, whatever layout
+    conv_weights_in_run_layout gave them (a channels-last sum moves its 7th digit).
     """
     params = [p for g in optimizer.param_groups for p in g["params"]]
     if clip:
         grad_norm = torch.nn.utils.clip_grad_norm_(params, clip).item()
     else:
-        grad_norm = torch.nn.utils.get_total_norm([p.grad for p in params if p.grad is not None]).item() \
-            if measure else None
+        grad_norm = torch.nn.utils.get_total_norm([p.grad.contiguous() for p in params if p.grad is not None]
+                                                  ).item() if measure else None
     optimizer.step()
     scheduler.step()
     return grad_norm

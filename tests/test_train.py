@@ -109,16 +109,39 @@ def test_unclipped_baseline_step_skips_the_norm_on_unlogged_steps_and_changes_no
     assert all(torch.equal(a, b) and torch.equal(a, c) for a, b, c in zip(old, logged, unlogged))
 
 
-def uninterrupted_and_resumed(arm: str, preset, data: str, root, monkeypatch) -> tuple[str, str]:
-    """final.pt of an uninterrupted run in root/full and of a run killed after its step-2 resume.pt and
-    resumed, in root/cut."""
+def contiguous(obj):
+    """obj with every tensor in it contiguous: a checkpoint as train.py wrote it before conv_weights_in_run_layout."""
+    if isinstance(obj, dict):
+        return {k: contiguous(v) for k, v in obj.items()}
+    if isinstance(obj, list):
+        return [contiguous(v) for v in obj]
+    return obj.contiguous() if torch.is_tensor(obj) else obj
+
+
+def test_logged_grad_norm_sums_channels_last_gradients_in_the_contiguous_order():
+    """The baseline's logged norm is the one its contiguous weights gave before conv_weights_in_run_layout, to the
+    last bit: a channels-last gradient summed in its own memory order differs (here in the 7th digit)."""
+    torch.manual_seed(0)
+    conv = torch.nn.Conv2d(128, 256, 3, bias=False).to(memory_format=torch.channels_last)
+    conv.weight.grad = torch.randn(256, 128, 3, 3).contiguous(memory_format=torch.channels_last)
+    contiguous_norm = torch.nn.utils.get_total_norm([conv.weight.grad.contiguous()]).item()
+    assert torch.nn.utils.get_total_norm([conv.weight.grad]).item() != contiguous_norm
+    opt = torch.optim.AdamW(conv.parameters(), lr=1e-3, fused=True)
+    assert train.optimizer_step(opt, torch.optim.lr_scheduler.LambdaLR(opt, lambda s: 1.0), clip=None) == contiguous_norm
+
+
+def uninterrupted_and_resumed(arm: str, preset, data: str, root, monkeypatch, old_layout: bool = False
+                              ) -> tuple[str, str]:
+    """final.pt of an uninterrupted run in root/full and of a run killed after its step-2 resume.pt (with
+    old_layout, written with contiguous tensors) and resumed, in root/cut."""
     quiet = dict(episodes=EPISODES, log=lambda *_: None)
     full = train.train(arm, TASK, preset, data, str(root / "full"), **quiet)
     real_save = train.save_checkpoint
 
     def save_then_die(obj, path):
-        real_save(obj, path)
-        if obj.get("step") == 2 and path.endswith("resume.pt"):
+        cut = obj.get("step") == 2 and path.endswith("resume.pt")
+        real_save(contiguous(obj) if cut and old_layout else obj, path)
+        if cut:
             raise KeyboardInterrupt
     monkeypatch.setattr(train, "save_checkpoint", save_then_die)
     with pytest.raises(KeyboardInterrupt):
@@ -139,6 +162,36 @@ def test_resume_after_interruption_matches_an_uninterrupted_run(trained, tmp_pat
         assert torch.equal(a[k], b[k]), k
     steps = [json.loads(ln)["step"] for ln in open(tmp_path / "cut" / "smoke" / TASK / "ifm" / "log.jsonl")]
     assert steps == sorted(set(steps)) and steps[-1] == SMOKE.afm_steps
+
+
+def test_baseline_resumes_exactly_from_an_older_resume_pt_with_contiguous_weights(trained, tmp_path, monkeypatch):
+    """A resume.pt written before the baseline's conv weights took their run layout (contiguous weights and
+    AdamW moments) resumes to the uninterrupted run's bits: fused AdamW needs the moments in the weights' layout."""
+    full, resumed = uninterrupted_and_resumed("act", SMOKE, trained[0], tmp_path, monkeypatch, old_layout=True)
+    rewritten = torch.load(tmp_path / "cut" / "smoke" / TASK / "act" / "resume.pt", weights_only=False)
+    assert rewritten["step"] == SMOKE.act_steps          # written again by the resumed run, in the run layout
+    assert rewritten["optimizer"]["state"][0]["exp_avg"].is_contiguous(memory_format=torch.channels_last)
+    a, b = torch.load(full, weights_only=False)["model"], torch.load(resumed, weights_only=False)["model"]
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+
+
+def test_conv_weights_in_run_layout_change_no_bit(trained, tmp_path, monkeypatch):
+    """The baseline's conv weights are channels-last where the conv's input is larger than 1x1 (the images'
+    order) and contiguous where it is 1x1; a baseline trained with every weight contiguous logs the same losses
+    and grad norms and ends at the same weights: the layout saves copies, not arithmetic."""
+    data, _, base = trained
+    weights = torch.load(base, weights_only=False)["model"]
+    first, last = "current_cams.cam_high.backbone.conv1.weight", "current_tacs.tac_left.backbone.layer4.1.conv2.weight"
+    assert weights[first].is_contiguous(memory_format=torch.channels_last) and not weights[first].is_contiguous()
+    assert weights[last].is_contiguous() and weights[last].shape[-2:] == (3, 3)    # its input is 1x1 at 32x32
+    monkeypatch.setattr(train, "conv_weights_in_run_layout", lambda model, optimizer, preset: None)
+    plain = train.train("act", TASK, SMOKE, data, str(tmp_path), episodes=EPISODES, log=lambda *_: None)
+    logs = [[(r["loss"], r["grad_norm"]) for r in map(json.loads, open(os.path.join(os.path.dirname(p), "log.jsonl")))]
+            for p in (base, plain)]
+    assert len(logs[0]) > 1 and logs[0] == logs[1]
+    other = torch.load(plain, weights_only=False)["model"]
+    assert all(v.is_contiguous() for v in other.values())
+    assert other.keys() == weights.keys() and all(torch.equal(weights[k], other[k]) for k in weights)
 
 
 def test_refusals_name_the_file(trained, tmp_path):

@@ -596,7 +596,8 @@ def conv_weights_in_run_layout(model: act.ACTPolicy, optimizer: torch.optim.Opti
     contiguous. One probe forward at the preset's image sizes finds those. 3-6 % of a Lift Can step on an AVX2
     machine, the same bits (reports/cpu/speed.md). Moments follow their weight because fused AdamW steps a
     channels-last weight with contiguous moments wrongly, silently (a resume.pt written before this change
-    holds contiguous ones). The AFM family trains no convolution (its ResNet-18s are frozen and cached)."""
+    holds contiguous ones). The AFM family trains no convolution (its ResNet-18s are frozen and cached); on
+    a GPU, where this was not measured, the weights stay contiguous."""
     area: dict[torch.nn.Conv2d, int] = {}
     hooks = [m.register_forward_pre_hook(lambda m, x: area.__setitem__(m, x[0].shape[-2] * x[0].shape[-1]))
              for m in model.modules() if isinstance(m, torch.nn.Conv2d)]
@@ -649,7 +650,7 @@ def train(arm: str, task: str, preset: Preset, data_dir: str, runs: str, seed: i
     model.to(dd.device)
     optimizer, scheduler = build_optimizer(model, st)
     start = restore(run, st, task, preset, model, optimizer, scheduler, log) if resume else 0
-    if not st.from_baseline:
+    if not st.from_baseline and dd.device.type == "cpu":
         conv_weights_in_run_layout(model, optimizer, preset)
     meta = functools.partial(checkpoint_meta, arm, task, preset, model=model, norm=norm, demos_sha=demos_sha,
                              episodes=episodes, baseline_sha=run.baseline_sha)

@@ -8,7 +8,8 @@ from torch.profiler import profile, ProfilerActivity, schedule
 arm, task = (sys.argv[1:] or ["ifm"])[0], "put_shelf"
 train.keep_freed_memory()                                   # as train.py's main
 preset = dataclasses.replace(train.PRESETS["cpu"], ckpt_every=10000)
-runs, episodes = tempfile.mkdtemp(), train.split_episodes(task)["train"]
+root = tempfile.TemporaryDirectory()                        # its checkpoints are ~1 GB: removed at exit
+runs, episodes = root.name, train.split_episodes(task)["train"]
 train.train("act", task, preset, "data", runs, steps=1, episodes=episodes, log=lambda *_: None)
 prof = profile(activities=[ProfilerActivity.CPU], schedule=schedule(wait=10, warmup=2, active=20, repeat=1))
 step = train.optimizer_step

@@ -11,7 +11,7 @@ if sys.argv[3:]:
     import layouts
     layouts.apply(sys.argv[3])
 preset = dataclasses.replace(train.PRESETS["cpu"], diag_every=1, ckpt_every=1000)
-runs = tempfile.mkdtemp()
-train.train("act", "lift_can", preset, "data", runs, steps=int(sys.argv[2]), log=lambda *_: None)
-for r in map(json.loads, open(f"{runs}/cpu/lift_can/act/log.jsonl")):
-    print(r["step"], repr(r["loss"]), repr(r["grad_norm"]), f"{r['sec_per_step']:.3f}")
+with tempfile.TemporaryDirectory() as runs:                 # its checkpoints are ~1 GB: not kept
+    train.train("act", "lift_can", preset, "data", runs, steps=int(sys.argv[2]), log=lambda *_: None)
+    for r in map(json.loads, open(f"{runs}/cpu/lift_can/act/log.jsonl")):
+        print(r["step"], repr(r["loss"]), repr(r["grad_norm"]), f"{r['sec_per_step']:.3f}")

@@ -419,22 +419,22 @@ class ACTPolicy(nn.Module):
         return mem, pos
 
     def future_slots(self, batch: int, device: torch.device, future: dict[str, Tensor] | None,
-                     future_streams: dict[str, Tensor] | None,
+                     future_features: dict[str, Tensor] | None,
                      forced_zero: bool) -> tuple[Tensor, dict[str, Tensor] | None]:
         """The 12 gated slots for this call, by arm and evaluation switch. -> (B, 12, D), diagnostics info."""
-        given = future is not None or future_streams is not None
+        given = future is not None or future_features is not None
         if forced_zero or self.arm == "zero-train":
             if given:
                 why = "forced_zero zeroes every slot" if forced_zero else "arm 'zero-train' never reads future data"
-                raise ValueError(f"{why}: pass future=None and future_streams=None")
+                raise ValueError(f"{why}: pass future=None and future_features=None")
             if forced_zero:                                                      # AFM Forced-Zero
                 return torch.zeros(batch, self.afm_cfg.n_slots, self.cfg.hidden_dim, device=device), None
             return self.future.read(*self.future.zero_input(batch, device))      # AFM Zero-Train
-        if future is not None and future_streams is not None:
-            raise ValueError("pass either future (images) or future_streams (encoded by encode_frames), not both")
-        if future_streams is not None:                                           # (b) on cached (a)
-            return self.future.read({m: future_streams[m] for m in ("H", "L", "R")},
-                                    future_streams["phase"], future_streams["mask"])
+        if future is not None and future_features is not None:
+            raise ValueError("pass either future (images) or future_features (encoded by encode_frames), not both")
+        if future_features is not None:                                          # (b) on cached (a)
+            return self.future.read_features({n: future_features[n] for n in self.future.encoders.stream_names},
+                                             future_features["phase"], future_features["mask"])
         if future is None:
             raise ValueError(f"arm {self.arm!r} reads oracle futures: pass future (or forced_zero=True)")
         missing = [n for n in self.cfg.streams + ("phase", "mask") if n not in future]
@@ -468,7 +468,7 @@ class ACTPolicy(nn.Module):
     # -- forward / loss --------------------------------------------------------
     def forward(self, qpos: Tensor, images: dict[str, Tensor], actions: Tensor | None = None,
                 is_pad: Tensor | None = None, future: dict[str, Tensor] | None = None,
-                future_streams: dict[str, Tensor] | None = None, forced_zero: bool = False,
+                future_features: dict[str, Tensor] | None = None, forced_zero: bool = False,
                 current: tuple[Tensor, tuple] | None = None) -> dict:
         """-> {'a_hat': (B, chunk, A), 'mu', 'logvar': (B, latent) or None, 'future_info': dict or None}.
 
@@ -483,7 +483,7 @@ class ACTPolicy(nn.Module):
         B, dev = qpos.shape[0], qpos.device
         mu = logvar = info = slots = None
         if self.arm == "act":
-            if future is not None or future_streams is not None or forced_zero:
+            if future is not None or future_features is not None or forced_zero:
                 raise ValueError("arm 'act' (UniVTAC-ACT*) reads no future: pass future=None, forced_zero=False")
             if actions is not None:
                 is_pad = is_pad if is_pad is not None else torch.zeros(actions.shape[:2], dtype=torch.bool, device=dev)
@@ -493,7 +493,7 @@ class ACTPolicy(nn.Module):
                 z = torch.zeros(B, self.cfg.latent_dim, device=dev)
         else:
             z = torch.zeros(B, self.cfg.latent_dim, device=dev)                  # CVAE disabled: z = 0 always
-            slots, info = self.future_slots(B, dev, future, future_streams, forced_zero)
+            slots, info = self.future_slots(B, dev, future, future_features, forced_zero)
         mem, pos = self.memory(qpos, images, self.latent_out_proj(z), slots, current)
         mem = self.encoder(mem, pos)
         tgt = torch.zeros(B, self.cfg.chunk_size, self.cfg.hidden_dim, device=dev)   # DETR: zero targets

@@ -5,13 +5,16 @@ policy N reference frames per stream (head camera(s), left and right tactile)
 with their phases phi_i (Eq. 1); this file turns them into 12 gated slots that
 act.py writes into the ACT encoder memory (Eq. 11).
 
-The path is split in two because every weight is frozen at evaluation:
-  (a) ``FutureMemory.encode_frames``: per frame, Eq. 3 (ResNet-18s, the costly
-      part). evaluate.py runs it once over every frame of a demo and gathers
-      the rows of each window by index.
-  (b) ``FutureMemory.read``: per policy call, Eq. 4 (temporal residual on the
-      sampled sequence), Eq. 5-8 (phase-local slot attention) with the route
-      of Eq. 9 (AFM) or Eq. 10 (IFM), then the zero-initialised tanh gates.
+The path is split in two because every weight is frozen at evaluation (and
+the future ResNet-18s at the cpu preset's training):
+  (a) ``FutureMemory.encode_frames``: per frame, Eq. 3's ResNet-18s (the
+      costly part), one feature per stream. evaluate.py runs it once over
+      every frame of a demo and gathers the rows of each window by index.
+  (b) ``FutureMemory.read_features``: per policy call, the rest of Eq. 3 (the
+      MLP fusing two cameras into H), then ``FutureMemory.read``: Eq. 4
+      (temporal residual on the sampled sequence), Eq. 5-8 (phase-local slot
+      attention) with the route of Eq. 9 (AFM) or Eq. 10 (IFM), then the
+      zero-initialised tanh gates.
 ``FutureMemory.forward`` is (b) after (a); tests pin that they agree.
 
 Streams are named after the paper: H (visual), L (left tactile), R (right
@@ -83,7 +86,9 @@ class FutureEncoders(nn.Module):
     starts out encoded exactly as the policy already encodes the present. Camera
     features are spatially mean-pooled (after the 1x1 conv, which commutes with
     the mean). With several cameras each is encoded separately and a two-layer
-    MLP fuses them into one D-dim H stream.
+    MLP fuses them into one D-dim H stream. `features` (the ResNet-18s) and
+    `streams` (the fusion) are separate so that frozen ResNet-18s can be
+    encoded once per frame while the fusion still trains.
     """
 
     def __init__(self, cameras: nn.ModuleDict, tactile: nn.ModuleDict, hidden_dim: int, future_chunk: int):
@@ -103,6 +108,10 @@ class FutureEncoders(nn.Module):
     def stream_names(self) -> tuple[str, ...]:
         return tuple(self.cams) + tuple(self.tacs)
 
+    def backbones(self) -> list[nn.Module]:
+        """The ResNet-18s (what `train_future_encoders=False` freezes); the fusion MLP is not among them."""
+        return [self.cams, self.tacs]
+
     def _encode(self, encoder: nn.Module, frames: Tensor, pool: bool) -> Tensor:
         """(M, 3, H, W) -> (M, D), future_chunk frames per call (memory only: frozen BN, no batch coupling)."""
         feats = []
@@ -111,27 +120,44 @@ class FutureEncoders(nn.Module):
             feats.append(f.mean(dim=(-2, -1)) if pool else f)
         return torch.cat(feats)
 
-    def forward(self, images: dict[str, Tensor], mask: Tensor | None = None) -> dict[str, Tensor]:
-        """images: name -> (B, N, 3, H, W) in [0, 1]; mask (B, N), True = valid. -> 'H','L','R': (B, N, D).
+    @staticmethod
+    def _rows(B: int, N: int, mask: Tensor | None, device: torch.device) -> Tensor:
+        """Indices of the valid frames among the B * N (all of them without a mask)."""
+        return torch.arange(B * N, device=device) if mask is None else mask.reshape(-1).nonzero().squeeze(1)
+
+    def features(self, images: dict[str, Tensor], mask: Tensor | None = None) -> dict[str, Tensor]:
+        """The ResNet-18s of Eq. 3. images: name -> (B, N, 3, H, W) in [0, 1]; mask (B, N), True = valid.
+        -> name -> (B, N, D), cameras mean-pooled.
 
         Only valid frames are encoded; masked rows are returned as zeros (they are
         never read: Eq. 4 treats them as padding and Eq. 7 gives them weight 0).
         """
-        B, N = images[self.stream_names[0]].shape[:2]
-        rows = (torch.arange(B * N, device=images[self.stream_names[0]].device) if mask is None
-                else mask.reshape(-1).nonzero().squeeze(1))
-
-        def encode(name: str, encoder: nn.Module, pool: bool) -> Tensor:
-            return self._encode(encoder, images[name].flatten(0, 1)[rows], pool)   # (M, D)
-
-        cam_feats = [encode(n, enc, pool=True) for n, enc in self.cams.items()]
-        H = cam_feats[0] if self.fuse is None else self.fuse(torch.cat(cam_feats, dim=-1))
-        L, R = (encode(n, enc, pool=False) for n, enc in self.tacs.items())
+        first = images[self.stream_names[0]]
+        B, N = first.shape[:2]
+        rows = self._rows(B, N, mask, first.device)
         out = {}
-        for m, feats in zip(MODALITIES, (H, L, R)):
-            full = feats.new_zeros(B * N, feats.shape[-1]).index_copy(0, rows, feats)
-            out[m] = full.view(B, N, -1)
+        for encoders, pool in ((self.cams, True), (self.tacs, False)):       # cameras mean-pooled, pads already (D,)
+            for name, enc in encoders.items():
+                feats = self._encode(enc, images[name].flatten(0, 1)[rows], pool)       # (M, D)
+                out[name] = feats.new_zeros(B * N, feats.shape[-1]).index_copy(0, rows, feats).view(B, N, -1)
         return out
+
+    def streams(self, features: dict[str, Tensor], mask: Tensor | None = None) -> dict[str, Tensor]:
+        """features (name -> (B, N, D)) -> 'H','L','R': (B, N, D). H is the camera's feature, or with several
+        cameras the fusion MLP of their concatenation on the valid rows (masked rows stay zero)."""
+        cams = [features[n] for n in self.cams]
+        H = cams[0]
+        if self.fuse is not None:
+            B, N, D = H.shape
+            rows = self._rows(B, N, mask, H.device)
+            fused = self.fuse(torch.cat(cams, dim=-1).flatten(0, 1)[rows])               # (M, D)
+            H = fused.new_zeros(B * N, D).index_copy(0, rows, fused).view(B, N, D)
+        L, R = (features[n] for n in self.tacs)
+        return dict(zip(MODALITIES, (H, L, R)))
+
+    def forward(self, images: dict[str, Tensor], mask: Tensor | None = None) -> dict[str, Tensor]:
+        """images: name -> (B, N, 3, H, W) in [0, 1]; mask (B, N), True = valid. -> 'H','L','R': (B, N, D)."""
+        return self.streams(self.features(images, mask), mask)
 
 
 class TemporalResidual(nn.Module):
@@ -203,7 +229,8 @@ class SlotReader(nn.Module):
 
 
 class FutureMemory(nn.Module):
-    """The whole future path: (a) encode_frames (Eq. 3), (b) read (Eq. 4-10 + gates)."""
+    """The whole future path: (a) encode_frames (Eq. 3's ResNet-18s), (b) read_features (Eq. 3's camera
+    fusion, then read: Eq. 4-10 + gates). (a) alone is what frozen future encoders let one compute once."""
 
     def __init__(self, cfg: AFMConfig, hidden_dim: int, n_heads: int, cameras: nn.ModuleDict,
                  tactile: nn.ModuleDict):
@@ -219,8 +246,8 @@ class FutureMemory(nn.Module):
         return [self.slot_gate] + [self.temporal[m].gate for m in MODALITIES]
 
     def encode_frames(self, images: dict[str, Tensor], mask: Tensor | None = None) -> dict[str, Tensor]:
-        """(a) Eq. 3. images: name -> (B, N, 3, H, W) in [0, 1]. -> 'H', 'L', 'R': (B, N, D)."""
-        return self.encoders(images, mask)
+        """(a) Eq. 3's ResNet-18s. images: name -> (B, N, 3, H, W) in [0, 1]. -> name -> (B, N, D) features."""
+        return self.encoders.features(images, mask)
 
     def slots(self, streams: dict[str, Tensor], phase: Tensor, mask: Tensor) -> tuple[Tensor, Tensor]:
         """(b) before the gates: Eq. 4 per stream, then Eq. 5-10. -> (B, 12, D), attention (B, h, 12, 3N)."""
@@ -238,10 +265,15 @@ class FutureMemory(nn.Module):
         gated = s * torch.tanh(self.slot_gate)[:, None]                          # (B, 12, D)
         return gated, {"slots": s.detach(), "attn": attn.detach()}
 
+    def read_features(self, features: dict[str, Tensor], phase: Tensor, mask: Tensor
+                      ) -> tuple[Tensor, dict[str, Tensor]]:
+        """(b) on (a)'s features (name -> (B, N, D)): H, L, R (Eq. 3's fusion), then `read`."""
+        return self.read(self.encoders.streams(features, mask), phase, mask)
+
     def forward(self, future: dict[str, Tensor]) -> tuple[Tensor, dict[str, Tensor]]:
         """(b) after (a): future holds name -> (B, N, 3, H, W), 'phase' (B, N), 'mask' (B, N) bool."""
-        streams = self.encode_frames({n: future[n] for n in self.encoders.stream_names}, future["mask"])
-        return self.read(streams, future["phase"], future["mask"])
+        features = self.encode_frames({n: future[n] for n in self.encoders.stream_names}, future["mask"])
+        return self.read_features(features, future["phase"], future["mask"])
 
     def zero_input(self, batch: int, device: torch.device) -> tuple[dict[str, Tensor], Tensor, Tensor]:
         """AFM Zero-Train: literal (B, 12, D) zeros in place of the encoded future, before Eq. 4.

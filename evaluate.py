@@ -730,10 +730,10 @@ def check_checkpoint(path: str, condition: str, task: str, preset: str, sim: sim
 
 @dataclass
 class EncodedReference:
-    """The paired demo's frames encoded ONCE per rollout (Eq. 3; every weight is frozen at evaluation),
-    then gathered per policy call by Eq. 2 + Eq. 1, exactly the rows training would encode."""
+    """The paired demo's frames encoded ONCE per rollout (Eq. 3's ResNet-18s; every weight is frozen at
+    evaluation), then gathered per policy call by Eq. 2 + Eq. 1, exactly the rows training would encode."""
     reference: oracle.ReferenceTrajectory
-    streams: dict[str, torch.Tensor]          # 'H', 'L', 'R' -> (T, D)
+    features: dict[str, torch.Tensor]         # stream name -> (T, D): Eq. 3's ResNet-18s (the fusion runs per call)
 
     @classmethod
     @torch.no_grad()
@@ -741,13 +741,13 @@ class EncodedReference:
         frames = {n: act.image_tensor(np.array(reference.frames[n]))[None]   # a writable copy of the read-only frames
                   for n in policy.future.encoders.stream_names}
         encoded = policy.future.encode_frames(frames)                       # (1, T, D) each
-        return cls(reference, {m: x[0] for m, x in encoded.items()})
+        return cls(reference, {n: x[0] for n, x in encoded.items()})
 
     def at(self, p: int) -> dict[str, torch.Tensor]:
-        """future_streams of policy call p: 'H','L','R' (1, N, D), 'phase' (1, N), 'mask' (1, N) bool."""
+        """future_features of policy call p: stream name -> (1, N, D), 'phase' (1, N), 'mask' (1, N) bool."""
         idx, phi, mask = self.reference.indices_at(p)                        # Eq. 2 then Eq. 1
         valid = torch.from_numpy(mask)
-        out = {m: (x[torch.from_numpy(idx)] * valid[:, None])[None] for m, x in self.streams.items()}  # padding = 0, as in training
+        out = {n: (x[torch.from_numpy(idx)] * valid[:, None])[None] for n, x in self.features.items()}  # padding = 0 (never read)
         out["phase"], out["mask"] = torch.from_numpy(phi)[None], valid[None]
         return out
 
@@ -757,7 +757,7 @@ def future_inputs(condition: str, reference: EncodedReference | None, p: int) ->
     if condition == "forced-zero":
         return {"forced_zero": True}                  # the AFM checkpoint with every slot zeroed
     if split_condition(condition)[0] in ORACLE_CONDITIONS:
-        return {"future_streams": reference.at(p)}
+        return {"future_features": reference.at(p)}
     return {}                                         # baseline: no future; Zero-Train: its own literal zeros
 
 
@@ -961,7 +961,7 @@ def worker_envs(task: str, sim: dict, count: int) -> list[sim_tasks.Env]:
 def first_frame_feature(policy: act.ACTPolicy, images: dict[str, np.ndarray]) -> np.ndarray:
     """The frozen future encoder's vision feature ('H', Eq. 3) of one frame: name -> (H, W, 3). -> (D,)"""
     frames = {n: act.image_tensor(np.array(images[n]))[None, None] for n in policy.future.encoders.stream_names}
-    return policy.future.encode_frames(frames)["H"][0, 0].numpy()
+    return policy.future.encoders(frames)["H"][0, 0].numpy()
 
 
 def retrieval_library(job: Job, policy: act.ACTPolicy, load) -> dict[int, np.ndarray]:

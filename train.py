@@ -148,7 +148,8 @@ WHY = {  # printed beside each deviation when a run starts
     "act.camera_stride": "64x64 images give ResNet-18 a 2x2 grid, four tokens to place a 3 cm object; stride 16 "
                          "(layer4 unstrided) gives 4x4, 3% slower, but not the cpu preset (dev: Put Shelf 9/30 vs "
                          "6/30, Insert Hole 1/20 vs 11/20, Lift Can 4/20 vs 3/20)",
-    "train_future_encoders": "their backward dominates AFM cost; frozen copies are encoded once per frame",
+    "train_future_encoders": "their backward dominates AFM cost; frozen copies are encoded once per frame (the "
+                             "two-camera tasks' fusion MLP still trains where a future is read)",
     "act_steps": "CPU budget: 1800 x 32 = 57.6k samples (the paper's 256k): 33 min a task with one camera, 42 with two",
     "act_batch": "CPU budget: 32 trains more samples per second than 8 (dev: Put Shelf 10/30 vs 6/30, Insert "
                  "Hole 12/20 vs 11/20, Lift Can 15/20 vs 3/20)",
@@ -305,7 +306,7 @@ def make_batch(demos: list[Demo], items: list[tuple[int, int]], streams: tuple[s
     the L1 (Eq. 12). `ocfg=None` builds no future at all (baseline and
     Zero-Train never read future frames). With `encoded` (frozen future
     encoders, see `encode_demos`) the future comes as gathered features
-    ('future_streams') instead of images; with `current` (the AFM family's
+    ('future_features') instead of images; with `current` (the AFM family's
     frozen current encoders, see `encode_current_demos`) the current
     observation's tokens ('current') replace its images. With `shift`
     (corners from `shift_offsets`, pad) the named camera images are randomly
@@ -340,20 +341,23 @@ def make_batch(demos: list[Demo], items: list[tuple[int, int]], streams: tuple[s
         batch["future"] = future | {n: act.image_tensor(np.stack([demos[i].images[n][w[0]] for (i, _), w in
                                                                zip(items, windows)])) for n in streams}
     else:
-        batch["future_streams"] = future | {m: torch.stack([encoded[i][m][w[0]] for (i, _), w in
-                                                             zip(items, windows)]) for m in afm.MODALITIES}
+        batch["future_features"] = future | {n: torch.stack([encoded[i][n][w[0]] for (i, _), w in
+                                                              zip(items, windows)]) for n in encoded[0]}
     return batch
 
 
 @torch.no_grad()
 def encode_demos(model: act.ACTPolicy, demos: list[Demo]) -> list[dict[str, torch.Tensor]]:
-    """Eq. 3 once over every training frame, for frozen future encoders: per demo {'H','L','R': (T, D)}.
+    """Eq. 3's ResNet-18s once over every training frame, for frozen future encoders: per demo
+    {stream name: (T, D)}.
 
     Exact, not an approximation: a frozen ResNet-18 (frozen batch norm, no
-    dropout) maps a frame to the same features at every step.
+    dropout) maps a frame to the same features at every step. The two-camera
+    fusion MLP is not frozen (`build_policy`), so it runs on these features at
+    every step (`act.ACTPolicy.future_slots`).
     """
     names = model.future.encoders.stream_names
-    return [{m: x[0] for m, x in model.future.encode_frames({n: act.image_tensor(d.images[n])[None] for n in names}).items()}
+    return [{n: x[0] for n, x in model.future.encode_frames({n: act.image_tensor(d.images[n])[None] for n in names}).items()}
             for d in demos]
 
 
@@ -582,7 +586,8 @@ def build_policy(st: Stage, task: str, preset: Preset, run: Run, demos_sha: str,
                          f"retrain it with `python train.py --arm act --task {task} --preset {preset.name}`")
     model = act.ACTPolicy.from_baseline(policy_from_checkpoint(base), st.arm, afm_config(preset, st.arm))
     if st.frozen_future_encoders:
-        model.future.encoders.requires_grad_(False)
+        for backbone in model.future.encoders.backbones():      # the ResNet-18s; the camera fusion MLP trains
+            backbone.requires_grad_(False)
     return model, {k: np.asarray(v, np.float32) for k, v in base["norm"].items()}
 
 
@@ -626,7 +631,11 @@ def restore(run: Run, st: Stage, task: str, preset: Preset, model: act.ACTPolicy
         raise ValueError(f"{run.resume}: started from another baseline checkpoint than {run.baseline}; "
                          "delete it (or run without --resume) to train from the current baseline")
     model.load_state_dict(state["model"])
-    optimizer.load_state_dict(state["optimizer"])
+    try:
+        optimizer.load_state_dict(state["optimizer"])
+    except ValueError as e:      # e.g. a two-camera AFM run of commit 849986e or older (its fusion MLP frozen)
+        raise ValueError(f"{run.resume}: its optimizer state is for other trainable parameters ({e}); delete it "
+                         "(or run without --resume) to train from step 0") from None
     scheduler.load_state_dict(state["scheduler"])
     log(f"resuming {run.resume} at step {state['step']}")
     return state["step"]
@@ -669,7 +678,8 @@ def fit(st: Stage, preset: Preset, model: act.ACTPolicy, optimizer, scheduler, d
     resume.pt every ckpt_every steps."""
     net = model
     if dd.world > 1:
-        # Zero-Train has future modules but never reads a future: its future encoders get no gradient
+        # Zero-Train has future modules but never reads a future: its future encoders (the fusion MLP too) get
+        # no gradient
         net = torch.nn.parallel.DistributedDataParallel(
             model, find_unused_parameters=st.from_baseline and not st.reads_future)
     micro, accum = batch_layout(st, dd.world)
@@ -696,7 +706,7 @@ def fit(st: Stage, preset: Preset, model: act.ACTPolicy, optimizer, scheduler, d
             sync = k == accum - 1
             with (net.no_sync() if dd.world > 1 and not sync else contextlib.nullcontext()):
                 out = net(batch["qpos"], batch["images"], batch["actions"], batch["is_pad"], batch.get("future"),
-                          batch.get("future_streams"), current=batch.get("current"))
+                          batch.get("future_features"), current=batch.get("current"))
                 losses = model.loss(out, batch["actions"], batch["is_pad"])
                 (losses["loss"] / accum).backward()
             total += losses["loss"].item() / accum

@@ -379,25 +379,37 @@ def test_encoding_in_chunks_of_8_equals_one_pass(afm2):
         assert torch.equal(chunked[m][1, 7:], torch.zeros(3, 32))        # masked rows are not encoded
 
 
-def test_cached_encoding_then_read_equals_the_plain_forward(family):
-    model = with_open_gates(family["ifm"]).eval()
+@pytest.mark.parametrize("cameras", [1, 2])
+def test_cached_encoding_then_read_equals_the_plain_forward(family, afm2, cameras):
+    """(a) once, then (b) on its features: bitwise the image path, and with two cameras the fusion MLP (part of
+    (b)) gets the image path's gradient, which is what lets it train over frozen, cached ResNet-18s."""
+    model = with_open_gates(family["ifm"] if cameras == 1 else afm2).eval()
     b, fut = make_batch(model.cfg), make_future(model.cfg)
     with torch.no_grad():
         plain = model(b["qpos"], b["images"], future=fut)["a_hat"]
         streams = model.future.encode_frames({n: fut[n] for n in model.cfg.streams}, fut["mask"])
-        split = model(b["qpos"], b["images"], future_streams={**streams, "phase": fut["phase"], "mask": fut["mask"]})
+        split = model(b["qpos"], b["images"], future_features={**streams, "phase": fut["phase"], "mask": fut["mask"]})
         # evaluate.py: encode every demo frame once, then gather each window's rows by index
         T = 9
         demo = {n: torch.rand(1, T, 3, 32, 32) for n in model.cfg.streams}
         every_frame = model.future.encode_frames(demo)
         rows = torch.tensor([2, 4, 6, 8])
-        gathered = {m: every_frame[m][:, rows] for m in MODALITIES}
+        gathered = {n: every_frame[n][:, rows] for n in model.cfg.streams}
         direct = model.future.encode_frames({n: demo[n][:, rows] for n in demo})
-    assert torch.equal(plain, split["a_hat"])
-    for m in MODALITIES:
-        torch.testing.assert_close(gathered[m], direct[m], rtol=1e-5, atol=1e-5)
+    assert set(streams) == set(model.cfg.streams) and torch.equal(plain, split["a_hat"])
+    for n in model.cfg.streams:
+        torch.testing.assert_close(gathered[n], direct[n], rtol=1e-5, atol=1e-5)
+    if cameras == 2:
+        fuse_grads = []
+        for kwargs in ({"future": fut}, {"future_features": {**streams, "phase": fut["phase"], "mask": fut["mask"]}}):
+            model.zero_grad()
+            model(b["qpos"], b["images"], **kwargs)["a_hat"].square().sum().backward()
+            fuse_grads.append([p.grad.clone() for p in model.future.encoders.fuse.parameters()])
+        assert all(g.abs().sum() > 0 for g in fuse_grads[1])
+        for g_image, g_cached in zip(*fuse_grads):
+            assert torch.equal(g_image, g_cached)
     with pytest.raises(ValueError, match="not both"):
-        model(b["qpos"], b["images"], future=fut, future_streams={**streams, "phase": fut["phase"], "mask": fut["mask"]})
+        model(b["qpos"], b["images"], future=fut, future_features={**streams, "phase": fut["phase"], "mask": fut["mask"]})
 
 
 # ---------------------------------------------------------------------------- diagnostics

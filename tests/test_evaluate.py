@@ -144,15 +144,12 @@ def test_forced_zero_differs_from_oracle_only_through_the_slots(bench):
     assert not torch.equal(chunk("oracle", p=0), chunk("oracle", p=40))   # Eq. 2: the window moves with p
 
 
-def test_frames_encoded_once_equal_the_training_path(bench):
-    """Gathering cached embeddings by indices_at(p) gives what encoding the window's images gives."""
-    policy, stats = load_policy(bench, "ifm")
+def assert_cached_reference_equals_the_window_images(policy: act.ACTPolicy, stats: dict,
+                                                    ref: oracle.ReferenceTrajectory, obs: dict) -> None:
+    """Gathering cached features by indices_at(p) gives what encoding the window's images gives."""
     with torch.no_grad():
         policy.future.slot_gate.fill_(1.0)
-    ref, seed = reference(bench, policy)
     encoded = ev.EncodedReference.encode(policy, ref)
-    with sim_tasks.make_env(TASK, SIM) as env:
-        obs = env.reset(seed)
     for p in (0, 9, 2 * ref.n_frames + 5):                # start, middle, past the end (padded window)
         window = ref.window(p)
         future = {n: act.image_tensor(np.array(window[n]))[None] for n in policy.cfg.streams}
@@ -163,6 +160,30 @@ def test_frames_encoded_once_equal_the_training_path(bench):
             direct = policy(qpos, images, future=future)["a_hat"][0]
         cached = ev.policy_chunks(policy, [obs], stats, [ev.future_inputs("ifm", encoded, p)])[0]
         torch.testing.assert_close(cached, direct, rtol=1e-5, atol=1e-5)
+
+
+def test_frames_encoded_once_equal_the_training_path(bench):
+    policy, stats = load_policy(bench, "ifm")
+    ref, seed = reference(bench, policy)
+    with sim_tasks.make_env(TASK, SIM) as env:
+        obs = env.reset(seed)
+    assert_cached_reference_equals_the_window_images(policy, stats, ref, obs)
+
+
+def test_two_camera_features_encoded_once_then_fused_per_call_equal_the_training_path():
+    """Lift Can (head + wrist): the reference caches each camera's features and the fusion MLP runs per call;
+    that equals encoding the window's images (random weights and frames at the smoke sizes)."""
+    torch.manual_seed(0)
+    base = act.ACTPolicy(train.act_config(SMOKE, "lift_can"), "act")
+    policy = ev.inference_policy(act.ACTPolicy.from_baseline(base, "ifm", train.afm_config(SMOKE, "ifm")))
+    assert policy.future.encoders.fuse is not None
+    rng = np.random.default_rng(0)
+    sizes = {n: SMOKE.image_size for n in policy.cfg.cameras} | {n: SMOKE.tactile_size for n in policy.cfg.tactile}
+    frames = {n: rng.integers(0, 256, (12, *hw, 3), dtype=np.uint8) for n, hw in sizes.items()}
+    ref = oracle.ReferenceTrajectory(frames, oracle.OracleConfig(n_future=policy.afm_cfg.n_future))
+    obs = {"qpos": rng.normal(size=8).astype(np.float32), "images": {n: f[0] for n, f in frames.items()}}
+    stats = {"qpos_mean": np.zeros(8, np.float32), "qpos_std": np.ones(8, np.float32)}
+    assert_cached_reference_equals_the_window_images(policy, stats, ref, obs)
 
 
 def test_rollout_is_deterministic_and_early_stop_uses_the_horizon(bench):

@@ -280,12 +280,12 @@ def test_frozen_future_encoders_are_encoded_once_and_stay_frozen(trained, tmp_pa
         by_feature = train.make_batch(demos, items, streams, stats, frozen.act.chunk_size, ocfg,
                                       train.encode_demos(model, demos))
         a = model(by_image["qpos"], by_image["images"], future=by_image["future"])["a_hat"]
-        b = model(by_feature["qpos"], by_feature["images"], future_streams=by_feature["future_streams"])["a_hat"]
+        b = model(by_feature["qpos"], by_feature["images"], future_features=by_feature["future_features"])["a_hat"]
     torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-5)
     with torch.no_grad():                                          # the current tokens cached per frame, too
         by_cache = train.make_batch(demos, items, streams, stats, frozen.act.chunk_size, ocfg, train.encode_demos(model, demos),
                                     train.encode_current_demos(model, demos))
-        c = model(by_cache["qpos"], by_cache["images"], future_streams=by_cache["future_streams"],
+        c = model(by_cache["qpos"], by_cache["images"], future_features=by_cache["future_features"],
                   current=by_cache["current"])["a_hat"]
     assert not by_cache["images"]                                  # no image is even converted
     torch.testing.assert_close(a, c, rtol=1e-4, atol=1e-5)
@@ -293,7 +293,7 @@ def test_frozen_future_encoders_are_encoded_once_and_stay_frozen(trained, tmp_pa
     for batch in (by_image, by_cache):
         model.zero_grad()
         out = model(batch["qpos"], batch["images"], batch["actions"], batch["is_pad"],
-                    future_streams=by_feature["future_streams"], current=batch.get("current"))
+                    future_features=by_feature["future_features"], current=batch.get("current"))
         model.loss(out, batch["actions"], batch["is_pad"])["loss"].backward()
         grads.append({n: q.grad.clone() for n, q in model.named_parameters() if q.grad is not None})
     assert grads[0].keys() == grads[1].keys() and "tactile_pos.weight" in grads[1]
@@ -312,6 +312,37 @@ def test_frozen_future_encoders_are_encoded_once_and_stay_frozen(trained, tmp_pa
     init = act.ACTPolicy.from_baseline(train.policy_from_checkpoint(train.load_checkpoint(base)), "afm",
                                        train.afm_config(frozen, "afm"))
     assert not torch.equal(after["future.reader.slots"], init.future.reader.slots.detach())  # the reader trained
+
+
+def test_frozen_future_encoders_keep_the_two_camera_fusion_mlp_trainable(tmp_path):
+    """Lift Can (head + wrist): with the future ResNet-18s frozen and cached, the MLP fusing the two cameras
+    into H (Eq. 3) is still optimised and moves; the ResNet-18s stay the baseline's."""
+    task = "lift_can"
+    data = write_demo_folder(tmp_path / "data", task, EPISODES, cameras=train.cameras_of(task),
+                             image_size=SMOKE.image_size, tactile_size=SMOKE.tactile_size)
+    runs = str(tmp_path / "runs")
+    base = train.train("act", task, SMOKE, data, runs, episodes=EPISODES, log=lambda *_: None)
+    frozen = dataclasses.replace(SMOKE, train_future_encoders=False)
+    torch.manual_seed(0)                                           # train()'s own initialisation, seed 0
+    init = act.ACTPolicy.from_baseline(train.policy_from_checkpoint(train.load_checkpoint(base)), "afm",
+                                       train.afm_config(frozen, "afm"))
+    final = train.train("afm", task, frozen, data, runs, episodes=EPISODES, log=lambda *_: None)
+    after = torch.load(final, weights_only=False)["model"]
+    before = train.load_checkpoint(base)["model"]
+    fuse = {k for k in after if k.startswith("future.encoders.fuse.")}
+    assert len(fuse) == 4                                          # two Linear layers: weights and biases
+    assert all(not torch.equal(after[k], init.state_dict()[k]) for k in fuse), fuse
+    for k, v in after.items():
+        if k.startswith(("future.encoders.cams.", "future.encoders.tacs.")):
+            src = k.replace("future.encoders.cams.", "current_cams.").replace("future.encoders.tacs.", "current_tacs.")
+            assert torch.equal(v, before[src]), k
+    resume = os.path.join(os.path.dirname(final), "resume.pt")     # as written before the fusion MLP trained:
+    state = torch.load(resume, weights_only=False)                 # its optimizer lacks the MLP's 4 tensors
+    state["optimizer"]["param_groups"][0]["params"] = state["optimizer"]["param_groups"][0]["params"][4:]
+    torch.save(state, resume)
+    os.remove(final)
+    with pytest.raises(ValueError, match="resume.pt: its optimizer state is for other trainable parameters"):
+        train.train("afm", task, frozen, data, runs, episodes=EPISODES, resume=True, log=lambda *_: None)
 
 
 def test_development_split_never_overlaps_training_or_evaluation():

@@ -25,7 +25,8 @@ model, _ = train.build_policy(st, task, preset, train.run_paths(runs, preset, ta
 t = time.time(); future = train.encode_demos(model, demos); t_future = time.time() - t
 t = time.time(); tokens, grids = train.encode_current_demos(model, demos); t_current = time.time() - t
 cams = grids[0][0] * grids[0][1]                            # one camera: H is the mean of its tokens, L, R the next two
-diff = max(max((f["H"] - c[:, :cams].mean(1)).abs().max().item(), (f["L"] - c[:, cams]).abs().max().item(),
-               (f["R"] - c[:, cams + 1]).abs().max().item()) for f, c in zip(future, tokens))
+cam, left, right = model.future.encoders.stream_names     # encode_demos' features are keyed by stream
+diff = max(max((f[cam] - c[:, :cams].mean(1)).abs().max().item(), (f[left] - c[:, cams]).abs().max().item(),
+               (f[right] - c[:, cams + 1]).abs().max().item()) for f, c in zip(future, tokens))
 print(f"{sum(d.T for d in demos)} frames: future encoders {t_future:.1f} s, current {t_current:.1f} s; "
       f"largest |future - the same from the current tokens| {diff:.3g}")

@@ -6,8 +6,7 @@ Every 30 s one line of machine counters (/proc/stat: user, sys, idle, steal jiff
 (page faults, CPU seconds, RSS, context switches). When LOG.jsonl reaches each listed step: stop the
 training (SIGSTOP), time microbench.py in a fresh process, continue it (SIGCONT), then py-spy it for 60 s
 at 20 Hz (OUT.jsonl.spySTEP.txt, raw format) to compare where its time goes early and late. The pauses
-are in the training's own seconds (log.jsonl's sec_per_step), so leave their windows out of speed figures;
-start it once the training is past its first step, not beside it.
+are in the training's own seconds (log.jsonl's sec_per_step), so leave their windows out of speed figures.
 """
 import json
 import os

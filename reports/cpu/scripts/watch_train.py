@@ -7,6 +7,8 @@ Every 30 s one line of machine counters (/proc/stat: user, sys, idle, steal jiff
 training (SIGSTOP), time microbench.py in a fresh process, continue it (SIGCONT), then py-spy it for 60 s
 at 20 Hz (OUT.jsonl.spySTEP.txt, raw format) to compare where its time goes early and late. The pauses
 are in the training's own seconds (log.jsonl's sec_per_step), so leave their windows out of speed figures.
+Needs py-spy beside the interpreter (`pip install py-spy`; not in requirements.txt); spy_shares.py reads
+its profiles.
 """
 import json
 import os
@@ -58,8 +60,10 @@ def main(pid: int, log: str, out: str, marks: list[int]) -> None:
                     marks.pop(0)
                     t = time.time()
                     os.kill(pid, signal.SIGSTOP)
-                    bench = microbench()
-                    os.kill(pid, signal.SIGCONT)
+                    try:
+                        bench = microbench()
+                    finally:                       # never leave the training stopped
+                        os.kill(pid, signal.SIGCONT)
                     write({"t": t, "event": "pause", "step": step, "bench": bench, "paused_s": time.time() - t})
                     subprocess.run([py_spy, "record", "--pid", str(pid), "--rate", "20", "--duration", "60",
                                     "--native", "--format", "raw", "-o", f"{out}.spy{step}.txt"],

@@ -202,10 +202,26 @@ class Tally:
     def tasks(self) -> list[str]:
         return [t for t in TASK_NAMES if any((t, c) in self.counts for c in ALL_CONDITIONS)]
 
-    def total(self, condition: str) -> tuple[int, int] | None:
-        """(successes, rollouts) of a condition over all tasks (the Average row), None if it never ran."""
-        pairs = [self.counts[t, condition] for t in self.tasks if (t, condition) in self.counts]
+    def total(self, condition: str, tasks: Sequence[str] | None = None) -> tuple[int, int] | None:
+        """(successes, rollouts) of a condition over `tasks` (default: all), None if it never ran there."""
+        pairs = [self.counts[t, condition] for t in (self.tasks if tasks is None else tasks)
+                 if (t, condition) in self.counts]
         return (sum(k for k, _ in pairs), sum(n for _, n in pairs)) if pairs else None
+
+    def shared_tasks(self, conditions: Sequence[str]) -> list[str]:
+        """The tasks on which every one of `conditions` that ran at all has rollouts."""
+        ran = [c for c in conditions if self.total(c)]
+        return [t for t in self.tasks if all((t, c) in self.counts for c in ran)]
+
+    def pooled(self, conditions: Sequence[str], who: str) -> tuple[list[str], str]:
+        """The tasks an average that compares `conditions` may pool, and a sentence naming them for a caption
+        ('' when each condition ran exactly those): a mean over tasks another condition never ran compares
+        task sets, not conditions (seven tasks' baseline against four tasks' AFM family, say)."""
+        shared = self.shared_tasks(conditions)
+        if all(self.total(c) == self.total(c, shared) for c in conditions):
+            return shared, ""
+        names = ", ".join(TASK_NAMES[t] for t in shared) or "none"
+        return shared, f"{who} only the {tasks_text(len(shared))} every one of them ran ({names})."
 
     def mapping_digest(self) -> str:
         """sha256 of the episode -> reset-seed mapping the rollouts used, over all tasks."""
@@ -221,6 +237,11 @@ class Tally:
                 f"horizon (policy calls) {horizons}; "
                 f"episode->seed mapping sha256 {self.mapping_digest()[:12]}; {len(self.checkpoints)} checkpoints; "
                 f"regenerate with `python evaluate.py --tables-only --results {results_dir}`")
+
+
+def tasks_text(n: int) -> str:
+    """'1 task', '4 tasks'."""
+    return f"{n} task" if n == 1 else f"{n} tasks"
 
 
 def tally(results_dir: str, tasks: Sequence[str] = tuple(TASK_NAMES)) -> Tally:
@@ -366,23 +387,33 @@ class Table:
 
 
 def marked_row(label: str, pairs: Sequence[tuple[int, int] | None], decimals: int | None,
-               second: bool = True, text=cell_text) -> tuple[str, list[tuple[str, str]]]:
-    """One labelled row of cells from (successes, rollouts) pairs, None where nothing ran."""
+               second: bool = True, text=cell_text, rank: bool = True) -> tuple[str, list[tuple[str, str]]]:
+    """One labelled row of cells from (successes, rollouts) pairs, None where nothing ran; rank=False marks none."""
     rates = [Fraction(*p) if p else None for p in pairs]
-    marks = rank_marks(rates, second)
+    marks = rank_marks(rates, second) if rank else [""] * len(rates)
     cells = [(text(*p, decimals) if r is not None else MISSING, m) for p, r, m in zip(pairs, rates, marks)]
     return label, cells
 
 
 def table1(t: Tally, results_dir: str, cfg: TableConfig = TableConfig()) -> Table:
-    """Table 1: one row per task, one column per condition, Average row 'k/350, p%'."""
+    """Table 1: one row per task, one column per condition, Average row 'k/350, p%'.
+
+    Where the columns ran different tasks, the Average row (each column over its own tasks, the paper's form)
+    is not ranked, and a second row pools, and ranks, only the tasks every column ran."""
     rows = [marked_row(TASK_NAMES[task], [t.counts.get((task, c)) for c in CONDITIONS], None)
             for task in t.tasks]
-    average = marked_row("Average", [t.total(c) for c in CONDITIONS], cfg.average_decimals)
+    shared, note = t.pooled(list(CONDITIONS), "The row below pools")
+    summary = [marked_row("Average", [t.total(c) for c in CONDITIONS], cfg.average_decimals, rank=not note)]
     caption = ("Success per task and condition, measured by this project in pybullet, with the Wilson 95 % "
                "interval in brackets. The highest score in each row is bold (ties all bold); the second-highest "
                "distinct score is underlined (ties all underlined).")
-    return Table(["Task", *CONDITIONS.values()], rows, [average], caption, t.footer(results_dir))
+    if note:
+        caption += (" The columns ran different tasks: the Average row pools each column's own and is not "
+                    "ranked. " + (note if shared else "No task has every column."))
+        if shared:
+            summary.append(marked_row(f"Average, the {tasks_text(len(shared))} every column ran",
+                                      [t.total(c, shared) for c in CONDITIONS], cfg.average_decimals))
+    return Table(["Task", *CONDITIONS.values()], rows, summary, caption, t.footer(results_dir))
 
 
 # The comparisons the paper draws (Sec. IV-C, V): A vs B.
@@ -410,14 +441,16 @@ def pairs_table(t: Tally, results_dir: str,
 
 
 def table2(t: Tally, results_dir: str, cfg: TableConfig = TableConfig()) -> Table:
-    """Table 2: AFM-family totals; as in the paper only the best average is marked (bold)."""
-    totals = [t.total(c) for c in FAMILY]
+    """Table 2: AFM-family totals over the tasks all four ran; as in the paper only the best average is marked."""
+    shared, note = t.pooled(FAMILY, "Pooled over")
+    totals = [t.total(c, shared) for c in FAMILY]
     successes = ("Successes", [(f"{p[0]}/{p[1]}" if p else MISSING, "") for p in totals])
     average = marked_row("Average SR", totals, cfg.average_decimals, second=False,
                          text=percent)
     interval = ("95% interval", [(interval_text(*p) if p else MISSING, "") for p in totals])
     rollouts = sum(p[1] for p in totals if p)
-    caption = f"AFM-family average performance across {rollouts} rollouts, measured by this project in pybullet."
+    caption = (f"AFM-family average performance across {rollouts} rollouts, measured by this project in pybullet."
+               + (f" {note}" if note else ""))
     return Table(["", *FAMILY_SHORT.values()], [successes, average, interval], [], caption, t.footer(results_dir))
 
 
@@ -428,15 +461,16 @@ def provider_rows() -> list[tuple[str, str]]:
 
 
 def table3(t: Tally, results_dir: str, cfg: TableConfig = TableConfig()) -> Table:
-    """Table 3 (beyond the paper): every future provider x {AFM, IFM}, per task and averaged, with intervals."""
+    """Table 3 (beyond the paper): every future provider x {AFM, IFM}, per task and averaged over the tasks every
+    row ran, with intervals."""
+    shared, note = t.pooled([key for key, _ in provider_rows()], "The Average column pools")
     rows = [(label, [(cell_text(*t.counts[task, key]) if (task, key) in t.counts else MISSING, "")
-                     for task in t.tasks] + [(cell_text(*t.total(key), cfg.average_decimals) if t.total(key)
-                                              else MISSING, "")])
-            for key, label in provider_rows()]
+                     for task in t.tasks] + [(cell_text(*total, cfg.average_decimals) if total else MISSING, "")])
+            for key, label in provider_rows() for total in [t.total(key, shared)]]
     caption = ("Future providers (beyond the paper) given to the AFM and the IFM checkpoints: the oracle, the oracle "
                "with one effect put back (visual or tactile future of another episode, tactile delayed), and "
                "retrieval of the nearest training demo. Wilson 95 % intervals in brackets; measured by this project "
-               "in pybullet.")
+               "in pybullet." + (f" {note}" if note else ""))
     return Table(["Provider", *(TASK_NAMES[task] for task in t.tasks), "Average"], rows, [], caption,
                  t.footer(results_dir))
 
@@ -499,10 +533,12 @@ class Canvas:
 
 
 def family_chart(t: Tally, results_dir: str, cfg: TableConfig = TableConfig()) -> Image.Image:
-    """Bars: the four AFM-family average success rates; dashed line: the UniVTAC-ACT* average."""
+    """Bars: the four AFM-family average success rates; dashed line: the UniVTAC-ACT* average; all five over
+    the tasks every one of them ran (Tally.pooled)."""
     c = Canvas.new(cfg, "Average success rate within the AFM family (this project, pybullet)")
     draw, font, small = c.draw, c.font, c.small
-    totals = {c: t.total(c) for c in (*FAMILY, BASELINE)}
+    shared, note = t.pooled((*FAMILY, BASELINE), "Bars and line pool")
+    totals = {c: t.total(c, shared) for c in (*FAMILY, BASELINE)}
     rates = {c: 100 * Fraction(*p) if p else None for c, p in totals.items()}
     top = max(10, 10 * math.ceil(1.15 * max((float(r) for r in rates.values() if r is not None), default=0) / 10))
     left, right, upper, lower = c.left, c.right, c.upper, c.lower
@@ -536,7 +572,7 @@ def family_chart(t: Tally, results_dir: str, cfg: TableConfig = TableConfig()) -
             draw.line([(x, y), (min(x + 8, right), y)], fill=(200, 30, 30), width=2)
         label = f"{CONDITIONS[BASELINE]} {percent(*totals[BASELINE], cfg.average_decimals)}"
         draw.text((right, y - 4), label, fill=(200, 30, 30), font=small, anchor="rb")
-    return c.footer(t.footer(results_dir), cfg)
+    return c.footer(" ".join(filter(None, (note, t.footer(results_dir)))), cfg)
 
 
 def provider_chart(t: Tally, results_dir: str, cfg: TableConfig = TableConfig()) -> Image.Image:
@@ -551,6 +587,7 @@ def provider_chart(t: Tally, results_dir: str, cfg: TableConfig = TableConfig())
     draw.line([(left, upper), (left, lower), (right, lower)], fill="black", width=2)
     slot = (right - left) / len(PROVIDERS)
     colours = {"oracle": (60, 120, 60), "ifm": (110, 150, 200)}
+    shared, note = t.pooled([key for key, _ in provider_rows()], "Bars pool")
     for i, (key, _) in enumerate(provider_rows()):
         group, base = divmod(i, 2)
         x0 = left + slot * (group + 0.15 + 0.35 * base)
@@ -558,7 +595,7 @@ def provider_chart(t: Tally, results_dir: str, cfg: TableConfig = TableConfig())
         if base == 0:
             draw.text((left + slot * (group + 0.5), lower + 14), PROVIDERS[group], fill="black", font=small,
                       anchor="mm")
-        total = t.total(key)
+        total = t.total(key, shared)
         if total is None:
             continue
         y = lower - (lower - upper) * total[0] / total[1]
@@ -568,7 +605,7 @@ def provider_chart(t: Tally, results_dir: str, cfg: TableConfig = TableConfig())
         draw.line([(mid, lo), (mid, hi)], fill="black", width=1)
         draw.text((mid, hi - 8), percent(*total, 0), fill="black", font=small, anchor="mm")
     draw.text((right, upper - 10), "green AFM, blue IFM", fill="black", font=small, anchor="rm")
-    return c.footer(t.footer(results_dir), cfg)
+    return c.footer(" ".join(filter(None, (note, t.footer(results_dir)))), cfg)
 
 
 # ---------------------------------------------------------------------------

@@ -176,6 +176,40 @@ def test_table1_missing_cell_and_partial_counts(tmp_path):
     assert cells[1] == (ev.MISSING, "") and cells[2] == (ev.MISSING, "")
 
 
+def test_averages_compare_only_the_tasks_every_condition_ran(tmp_path):
+    """A baseline on two tasks beside an AFM family on one: the own-task Average row is shown but not ranked,
+    the ranked row, Table 2, Table 3's Average column and both figures pool the shared task only."""
+    write_results(tmp_path, "put_shelf", "act", k_of_n(4, 4))
+    write_results(tmp_path, "lift_can", "act", k_of_n(0, 4))
+    for condition, k in {"zero-train": 1, "ifm": 2, "forced-zero": 1, "oracle": 3}.items():
+        write_results(tmp_path, "lift_can", condition, k_of_n(k, 4))
+    write_results(tmp_path, "put_shelf", "ifm@retrieval", k_of_n(2, 4))
+    write_results(tmp_path, "lift_can", "ifm@retrieval", k_of_n(4, 4))
+    t = tally(str(tmp_path))
+    table = table1(t, str(tmp_path))
+    (own_label, own), (shared_label, shared) = table.summary
+    assert own_label == "Average" and [m for _, m in own] == [""] * 5    # 4/8 vs 3/4 would compare task sets
+    assert own[0][0] == "4/8, 50.0% [22–78%]" and own[4][0] == "3/4, 75.0% [30–95%]"
+    assert shared_label == "Average, the 1 task every column ran"
+    assert shared[0] == ("0/4, 0.0% [0–49%]", "") and shared[4] == ("3/4, 75.0% [30–95%]", "best")
+    assert "pools only the 1 task every one of them ran (Lift Can)" in table.caption
+    assert "Lift Can" not in table2(t, str(tmp_path)).caption          # the family ran the same task: no note
+    t3 = ev.table3(t, str(tmp_path))
+    average = {label: cells[-1][0] for label, cells in t3.rows}
+    assert average["IFM (oracle)"] == "2/4, 50.0% [15–85%]"
+    assert average["IFM (retrieval)"] == "4/4, 100.0% [51–100%]"                  # not 6/8 over both tasks
+    assert "The Average column pools only the 1 task" in t3.caption
+    for chart in (ev.family_chart, ev.provider_chart):
+        alone = chart(t, str(tmp_path))
+        os.remove(results_path(str(tmp_path), "put_shelf", "act"))
+        os.remove(results_path(str(tmp_path), "put_shelf", "ifm@retrieval"))
+        same = chart(tally(str(tmp_path)), str(tmp_path))               # only Lift Can: the same bars and line
+        plot = (0, 40, alone.size[0], alone.size[1] - 80)               # above the footer, whose text differs
+        assert alone.crop(plot).tobytes() == same.crop(plot).tobytes()
+        write_results(tmp_path, "put_shelf", "act", k_of_n(4, 4))
+        write_results(tmp_path, "put_shelf", "ifm@retrieval", k_of_n(2, 4))
+
+
 def test_table2_family_averages(tmp_path):
     small_benchmark(tmp_path)
     table = table2(tally(str(tmp_path)), str(tmp_path))

@@ -208,16 +208,12 @@ class Tally:
                  if (t, condition) in self.counts]
         return (sum(k for k, _ in pairs), sum(n for _, n in pairs)) if pairs else None
 
-    def shared_tasks(self, conditions: Sequence[str]) -> list[str]:
-        """The tasks on which every one of `conditions` that ran at all has rollouts."""
-        ran = [c for c in conditions if self.total(c)]
-        return [t for t in self.tasks if all((t, c) in self.counts for c in ran)]
-
     def pooled(self, conditions: Sequence[str], who: str) -> tuple[list[str], str]:
         """The tasks an average that compares `conditions` may pool, and a sentence naming them for a caption
         ('' when each condition ran exactly those): a mean over tasks another condition never ran compares
         task sets, not conditions (seven tasks' baseline against four tasks' AFM family, say)."""
-        shared = self.shared_tasks(conditions)
+        ran = [c for c in conditions if self.total(c)]
+        shared = [t for t in self.tasks if all((t, c) in self.counts for c in ran)]
         if all(self.total(c) == self.total(c, shared) for c in conditions):
             return shared, ""
         names = ", ".join(TASK_NAMES[t] for t in shared) or "none"
@@ -464,9 +460,11 @@ def table3(t: Tally, results_dir: str, cfg: TableConfig = TableConfig()) -> Tabl
     """Table 3 (beyond the paper): every future provider x {AFM, IFM}, per task and averaged over the tasks every
     row ran, with intervals."""
     shared, note = t.pooled([key for key, _ in provider_rows()], "The Average column pools")
-    rows = [(label, [(cell_text(*t.counts[task, key]) if (task, key) in t.counts else MISSING, "")
-                     for task in t.tasks] + [(cell_text(*total, cfg.average_decimals) if total else MISSING, "")])
-            for key, label in provider_rows() for total in [t.total(key, shared)]]
+    rows = []
+    for key, label in provider_rows():
+        cells = [(cell_text(*t.counts[task, key]) if (task, key) in t.counts else MISSING, "") for task in t.tasks]
+        total = t.total(key, shared)
+        rows.append((label, cells + [(cell_text(*total, cfg.average_decimals) if total else MISSING, "")]))
     caption = ("Future providers (beyond the paper) given to the AFM and the IFM checkpoints: the oracle, the oracle "
                "with one effect put back (visual or tactile future of another episode, tactile delayed), and "
                "retrieval of the nearest training demo. Wilson 95 % intervals in brackets; measured by this project "

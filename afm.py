@@ -210,6 +210,24 @@ class SlotReader(nn.Module):
         source_modality = torch.arange(len(MODALITIES), device=self.edges.device).repeat_interleave(n)
         return self.edges[self.slot_modality][:, source_modality]
 
+    def score_terms(self, q: Tensor, k: Tensor, phase: Tensor, mask: Tensor, M: int
+                    ) -> tuple[Tensor, Tensor, Tensor]:
+        """Eq. 6's two terms and where they count: content (B, h, S, 3N), prior (B, S, 3N), allowed (B, S, 3N)."""
+        content = q @ k.transpose(-1, -2) / math.sqrt(self.head_dim)           # (B, h, S, 3N)  Eq. 6, first term
+        phi = phase.repeat(1, M)                                                # (B, 3N): same frames in every stream
+        prior = -(phi[:, None, :] - self.anchors[None, :, None]) ** 2 / (2 * self.sigma ** 2)  # (B, S, 3N) Eq. 6
+        allowed = self.readable(phase.shape[1])[None] & mask.repeat(1, M)[:, None, :]  # route (Eq. 9/10) & valid
+        return content, prior, allowed
+
+    @torch.no_grad()
+    def score_parts(self, sources: Tensor, phase: Tensor, mask: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """Eq. 6's content and prior terms of `forward` again, for the diagnostics (the forward keeps none)."""
+        B, M, N, D = sources.shape
+        S, h, dh = self.slots.shape[0], self.n_heads, self.head_dim
+        q = self.q(self.slots).view(S, h, dh).transpose(0, 1)                   # (h, S, dh)
+        k = self.k(sources.reshape(B, M * N, D)).view(B, M * N, h, dh).transpose(1, 2)   # (B, h, 3N, dh)
+        return self.score_terms(q, k, phase, mask, M)
+
     def forward(self, sources: Tensor, phase: Tensor, mask: Tensor) -> tuple[Tensor, Tensor]:
         """sources (B, 3, N, D) as H, L, R; phase, mask (B, N). -> slots (B, 12, D), attention (B, h, 12, 3N)."""
         B, M, N, D = sources.shape
@@ -218,10 +236,7 @@ class SlotReader(nn.Module):
         q = self.q(self.slots).view(S, h, dh).transpose(0, 1)                   # (h, S, dh)
         k = self.k(x).view(B, M * N, h, dh).transpose(1, 2)                     # (B, h, 3N, dh)
         v = self.v(x).view(B, M * N, h, dh).transpose(1, 2)                     # (B, h, 3N, dh)
-        content = q @ k.transpose(-1, -2) / math.sqrt(dh)                       # (B, h, S, 3N)  Eq. 6, first term
-        phi = phase.repeat(1, M)                                                # (B, 3N): same frames in every stream
-        prior = -(phi[:, None, :] - self.anchors[None, :, None]) ** 2 / (2 * self.sigma ** 2)  # (B, S, 3N) Eq. 6
-        allowed = self.readable(N)[None] & mask.repeat(1, M)[:, None, :]        # (B, S, 3N) route (Eq. 9/10) & valid
+        content, prior, allowed = self.score_terms(q, k, phase, mask, M)
         score = (content + prior[:, None]).masked_fill(~allowed[:, None], float("-inf"))
         attn = score.softmax(dim=-1)                                            # (B, h, S, 3N) Eq. 7, one joint softmax
         read = (attn @ v).transpose(1, 2).reshape(B, S, D)                      # concat over heads
@@ -249,21 +264,26 @@ class FutureMemory(nn.Module):
         """(a) Eq. 3's ResNet-18s. images: name -> (B, N, 3, H, W) in [0, 1]. -> name -> (B, N, D) features."""
         return self.encoders.features(images, mask)
 
-    def slots(self, streams: dict[str, Tensor], phase: Tensor, mask: Tensor) -> tuple[Tensor, Tensor]:
-        """(b) before the gates: Eq. 4 per stream, then Eq. 5-10. -> (B, 12, D), attention (B, h, 12, 3N)."""
+    def sources(self, streams: dict[str, Tensor], phase: Tensor, mask: Tensor) -> Tensor:
+        """Eq. 4 per stream: the slot reader's input (B, 3, N, D) as H, L, R."""
         n = phase.shape[1]
         if n > self.cfg.n_future:
             raise ValueError(f"got {n} future frames per stream but AFMConfig.n_future={self.cfg.n_future}")
         if not bool(mask.any(dim=1).all()):
             raise ValueError("a future mask row has no valid frame; the oracle always gives at least tau_ref (Eq. 1)")
-        sources = torch.stack([self.temporal[m](streams[m], mask) for m in MODALITIES], dim=1)  # (B, 3, N, D)
-        return self.reader(sources, phase, mask)
+        return torch.stack([self.temporal[m](streams[m], mask) for m in MODALITIES], dim=1)  # (B, 3, N, D)
+
+    def slots(self, streams: dict[str, Tensor], phase: Tensor, mask: Tensor) -> tuple[Tensor, Tensor]:
+        """(b) before the gates: Eq. 4 per stream, then Eq. 5-10. -> (B, 12, D), attention (B, h, 12, 3N)."""
+        return self.reader(self.sources(streams, phase, mask), phase, mask)
 
     def read(self, streams: dict[str, Tensor], phase: Tensor, mask: Tensor) -> tuple[Tensor, dict[str, Tensor]]:
         """(b) Eq. 4-10 and the tanh gates. -> gated slots (B, 12, D) and detached diagnostics inputs."""
-        s, attn = self.slots(streams, phase, mask)
+        sources = self.sources(streams, phase, mask)
+        s, attn = self.reader(sources, phase, mask)
         gated = s * torch.tanh(self.slot_gate)[:, None]                          # (B, 12, D)
-        return gated, {"slots": s.detach(), "attn": attn.detach()}
+        return gated, {"slots": s.detach(), "attn": attn.detach(), "sources": sources.detach(),
+                       "phase": phase.detach(), "mask": mask.detach()}
 
     def read_features(self, features: dict[str, Tensor], phase: Tensor, mask: Tensor
                       ) -> tuple[Tensor, dict[str, Tensor]]:
@@ -309,4 +329,33 @@ class FutureMemory(nn.Module):
         entropy = -(a * a.clamp_min(1e-30).log()).sum(-1)                       # (B, h, 12)
         for i, m in enumerate(MODALITIES):
             out[f"attn_entropy/{m}"] = entropy[:, :, self.reader.slot_modality == i].mean().item()
-        return out
+        content, prior, allowed = self.reader.score_parts(info["sources"], info["phase"], info["mask"])
+        return out | content_share(content, prior, allowed, self.reader.slot_modality)
+
+
+def masked_std(x: Tensor, allowed: Tensor) -> Tensor:
+    """Population std of x over its last axis, counting only the `allowed` positions (same shape, bool)."""
+    w = allowed.to(x.dtype)
+    n = w.sum(-1).clamp_min(1)
+    mean = (x * w).sum(-1) / n
+    return (((x - mean[..., None]) ** 2 * w).sum(-1) / n).sqrt()
+
+
+@torch.no_grad()
+def content_share(content: Tensor, prior: Tensor, allowed: Tensor, slot_modality: Tensor) -> dict[str, float]:
+    """How much of Eq. 6's slot-attention logit varies with the frames' content, per slot modality.
+
+    Over the positions a slot may read (route and mask), the content term q.k/sqrt(d) and the phase prior
+    -(phi - c)^2 / (2 sigma^2) each vary by some std; the softmax follows whichever varies more. Logged:
+    content_std/<m> and prior_std/<m> (means over batch, heads and the modality's slots) and
+    content_share/<m> = content_std / (content_std + prior_std): 0 when the attention is the phase prior
+    alone, 1 when the prior is flat. content (B, h, S, P); prior, allowed (B, S, P); slot_modality (S,).
+    """
+    c_std = masked_std(content, allowed[:, None].expand_as(content))             # (B, h, S)
+    p_std = masked_std(prior, allowed)                                            # (B, S)
+    out = {}
+    for i, m in enumerate(MODALITIES):
+        sel = slot_modality == i
+        c, p = c_std[:, :, sel].mean().item(), p_std[:, sel].mean().item()
+        out |= {f"content_std/{m}": c, f"prior_std/{m}": p, f"content_share/{m}": c / max(c + p, 1e-12)}
+    return out

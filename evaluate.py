@@ -45,6 +45,7 @@ import act
 import oracle
 import sim_tasks
 import storage
+import tactile
 import train
 
 # Condition keys (CLI) -> Table 1 column names, in the paper's column order (Sec. IV-C).
@@ -55,15 +56,23 @@ CONDITIONS = {
     "forced-zero": "AFM Forced-Zero",
     "oracle": "AFM Oracle",
 }
+# Beyond the paper: UniVTAC's vision-only ACT, the baseline trained without tactile streams (act.tactile = ()).
+VISION = "vision"
+VISION_LABEL = "ACT vision-only"
 # Condition -> the arm whose checkpoint it loads (Sec. IV-C): Forced-Zero is the AFM Oracle checkpoint.
-CONDITION_ARMS = {"act": "act", "zero-train": "zero-train", "ifm": "ifm", "forced-zero": "afm", "oracle": "afm"}
+CONDITION_ARMS = {"act": "act", "zero-train": "zero-train", "ifm": "ifm", "forced-zero": "afm", "oracle": "afm",
+                  VISION: "act"}
 ORACLE_CONDITIONS = ("ifm", "oracle")   # given the paired demo's frames at evaluation
 # Future providers beyond the paper (oracle.py), each given to the AFM ('oracle') and the IFM checkpoint;
 # results go to <condition>@<provider>.jsonl, the oracle keeps the plain condition names.
 PROVIDERS = ("oracle", "visual-mismatch", "tactile-mismatch", "tactile-shift", "retrieval")
 MODEL_OF = {"oracle": "AFM", "ifm": "IFM"}
 PROVIDER_CONDITIONS = tuple(f"{c}@{p}" for p in PROVIDERS[1:] for c in ORACLE_CONDITIONS)
-ALL_CONDITIONS = (*CONDITIONS, *PROVIDER_CONDITIONS)
+# Beyond the paper: any condition with every current tactile image replaced by its sensor's no-contact image
+# (tactile.no_contact_image); the oracle-fed ones keep their oracle future. Results: <condition>@touch-blind.jsonl.
+TOUCH_BLIND = "touch-blind"
+TOUCH_BLIND_CONDITIONS = tuple(f"{c}@{TOUCH_BLIND}" for c in CONDITIONS)
+ALL_CONDITIONS = (*CONDITIONS, *PROVIDER_CONDITIONS, *TOUCH_BLIND_CONDITIONS, VISION)
 
 
 def split_condition(condition: str) -> tuple[str, str]:
@@ -74,6 +83,10 @@ def split_condition(condition: str) -> tuple[str, str]:
 
 def condition_label(condition: str) -> str:
     base, provider = split_condition(condition)
+    if base == VISION:
+        return VISION_LABEL
+    if provider == TOUCH_BLIND:
+        return f"{CONDITIONS[base]} ({TOUCH_BLIND})"
     return CONDITIONS[base] if provider == "oracle" else f"{MODEL_OF[base]} ({provider})"
 BASELINE = "act"
 FAMILY = ("zero-train", "ifm", "forced-zero", "oracle")  # Table 2 / Fig. 3 columns
@@ -88,6 +101,9 @@ TASK_NAMES = {
     "insert_tube": "Insert Tube",
     "lift_can": "Lift Can",
 }
+# Positive controls (not in the paper): evaluated like a task, never in "all" nor in a seven-task average.
+CONTROL_NAMES = {"put_shelf_choice": "Put Shelf Choice (control)"}
+TITLES = {**TASK_NAMES, **CONTROL_NAMES}
 MISSING = "–"  # a cell with no rollouts yet
 
 
@@ -107,6 +123,8 @@ class EvalConfig:
     workers: int = 2                  # rollout processes (one torch thread each)
     envs: int = 8                     # episodes per worker stepped in lockstep, one batched forward per call
     tactile_shift: int = 5            # stored frames the tactile-shift provider delays touch behind vision
+    seed: int = 0                     # AFM-stage seed of the AFM-family checkpoints (train.py --seed); the
+                                      # baseline is the seed-0 one of every seed
     max_calls: int | None = None      # cap on policy calls per rollout; None = the task's horizon (the protocol).
                                       # A cap is a deviation: it is recorded in every line and table footer
     gif: str | None = None            # write the first rollout (first condition, first episode) as a GIF
@@ -132,9 +150,11 @@ class RolloutResult:
     horizon: int              # policy-call limit in force: the task's horizon unless EvalConfig.max_calls capped it
     future: dict | None = None  # what the future memory was given: provider, camera_demo, tactile_demo (the demos
                                 # whose camera / tactile frames it read), tactile_shift; None without a future
+    outcome: dict | None = None  # Task.outcome at the rollout's end (a positive control's goal and where the
+                                 # object went); None, and then not written, for the seven tasks
 
 
-REQUIRED_FIELDS = tuple(f for f in RolloutResult.__dataclass_fields__ if f != "future")
+REQUIRED_FIELDS = tuple(f for f in RolloutResult.__dataclass_fields__ if f not in ("future", "outcome"))
 
 
 def results_path(results_dir: str, task: str, condition: str) -> str:
@@ -156,7 +176,8 @@ def append_result(path: str, result: RolloutResult) -> None:
             data = f.read()
             if not data.endswith(b"\n"):
                 f.truncate(data.rfind(b"\n") + 1)
-        f.write((json.dumps(asdict(result), sort_keys=True) + "\n").encode())
+        record = {k: v for k, v in asdict(result).items() if k != "outcome" or v is not None}
+        f.write((json.dumps(record, sort_keys=True) + "\n").encode())
         f.flush()
         os.fsync(f.fileno())
 
@@ -197,10 +218,12 @@ class Tally:
     horizons: dict[str, int] = field(default_factory=dict)      # task -> policy-call limit of its rollouts
     mapping: dict[str, dict[int, int]] = field(default_factory=dict)  # task -> episode -> reset seed
     checkpoints: set[str] = field(default_factory=set)
+    placements: dict[tuple[str, str], dict[int, dict]] = field(default_factory=dict)  # -> episode -> outcome
+                                                                  # (positive controls: goal, placed)
 
     @property
     def tasks(self) -> list[str]:
-        return [t for t in TASK_NAMES if any((t, c) in self.counts for c in ALL_CONDITIONS)]
+        return [t for t in TITLES if any((t, c) in self.counts for c in ALL_CONDITIONS)]
 
     def total(self, condition: str, tasks: Sequence[str] | None = None) -> tuple[int, int] | None:
         """(successes, rollouts) of a condition over `tasks` (default: all), None if it never ran there."""
@@ -216,7 +239,7 @@ class Tally:
         shared = [t for t in self.tasks if all((t, c) in self.counts for c in ran)]
         if all(self.total(c) == self.total(c, shared) for c in conditions):
             return shared, ""
-        names = ", ".join(TASK_NAMES[t] for t in shared) or "none"
+        names = ", ".join(TITLES[t] for t in shared) or "none"
         return shared, f"{who} only the {tasks_text(len(shared))} every one of them ran ({names})."
 
     def mapping_digest(self) -> str:
@@ -227,7 +250,7 @@ class Tally:
     def footer(self, results_dir: str) -> str:
         rollouts = sum(n for _, n in self.counts.values())
         predicates = ", ".join(sorted(set(self.predicates.values())))
-        horizons = ", ".join(f"{TASK_NAMES[t]} {h}" for t, h in self.horizons.items())
+        horizons = ", ".join(f"{TITLES[t]} {h}" for t, h in self.horizons.items())
         return (f"Measured by this project (pybullet), not the paper's numbers: {rollouts} rollouts from "
                 f"{len(self.files)} files `{results_dir}/<task>/<condition>.jsonl`; predicate {predicates}; "
                 f"horizon (policy calls) {horizons}; "
@@ -276,6 +299,8 @@ def tally(results_dir: str, tasks: Sequence[str] = tuple(TASK_NAMES)) -> Tally:
                                      f"calls, other {task} results with {horizon}; rerun it with the same --max-calls")
                 out.checkpoints.add(str(record["checkpoint"]))
             out.outcomes[task, condition] = {e: bool(r["success"]) for e, r in records.items()}
+            if all(r.get("outcome") for r in records.values()):
+                out.placements[task, condition] = {e: r["outcome"] for e, r in records.items()}
             out.counts[task, condition] = (sum(out.outcomes[task, condition].values()), len(records))
             out.files.append(path)
     if not out.counts:
@@ -396,7 +421,7 @@ def table1(t: Tally, results_dir: str, cfg: TableConfig = TableConfig()) -> Tabl
 
     Where the columns ran different tasks, the Average row (each column over its own tasks, the paper's form)
     is not ranked, and a second row pools, and ranks, only the tasks every column ran."""
-    rows = [marked_row(TASK_NAMES[task], [t.counts.get((task, c)) for c in CONDITIONS], None)
+    rows = [marked_row(TITLES[task], [t.counts.get((task, c)) for c in CONDITIONS], None)
             for task in t.tasks]
     shared, note = t.pooled(list(CONDITIONS), "The row below pools")
     summary = [marked_row("Average", [t.total(c) for c in CONDITIONS], cfg.average_decimals, rank=not note)]
@@ -413,11 +438,15 @@ def table1(t: Tally, results_dir: str, cfg: TableConfig = TableConfig()) -> Tabl
 
 
 # The comparisons the paper draws (Sec. IV-C, V): A vs B.
-PAIRS = (("oracle", "ifm"), ("oracle", "forced-zero"), ("oracle", "act"), ("zero-train", "act"))
+PAIRS = (("oracle", "ifm"), ("oracle", "forced-zero"), ("oracle", "act"), ("zero-train", "act"),
+         ("oracle", "zero-train"), ("ifm", "zero-train"))
+# Beyond the paper, shown once they have rollouts: each provider against its oracle, each touch-blind condition
+# against itself with touch, the vision-only baseline against the baseline.
+EXTRA_PAIRS = (tuple((c, split_condition(c)[0]) for c in PROVIDER_CONDITIONS + TOUCH_BLIND_CONDITIONS)
+               + ((VISION, "act"),))
 
 
-def pairs_table(t: Tally, results_dir: str,
-                pairs=PAIRS + tuple((c, split_condition(c)[0]) for c in PROVIDER_CONDITIONS)) -> Table:
+def pairs_table(t: Tally, results_dir: str, pairs=PAIRS + EXTRA_PAIRS) -> Table:
     """Paired differences over shared episodes, per task and pooled over tasks, with exact McNemar p."""
     rows = []
     for a, b in pairs:
@@ -425,14 +454,14 @@ def pairs_table(t: Tally, results_dir: str,
                     if (task, a) in t.outcomes and (task, b) in t.outcomes else None for task in t.tasks]
         present = [d for d in per_task if d is not None]
         if not present and (a, b) not in PAIRS:
-            continue                                   # provider comparisons appear once they have rollouts
+            continue                                   # EXTRA_PAIRS appear once they have rollouts
         pooled = sum(present[1:], present[0]) if present else None
         rows.append((f"{condition_label(a)} vs {condition_label(b)}",
                      [(paired_text(d), "") for d in (*per_task, pooled)]))
     caption = ("Paired differences, A minus B, in points of success rate over the episodes both ran (same reset "
                "seeds); in brackets the episodes only A : only B succeeded and the exact two-sided McNemar p. "
                "Pooled: discordant episodes summed over tasks. Measured by this project in pybullet.")
-    return Table(["A vs B", *(TASK_NAMES[task] for task in t.tasks), "Pooled"], rows, [], caption,
+    return Table(["A vs B", *(TITLES[task] for task in t.tasks), "Pooled"], rows, [], caption,
                  t.footer(results_dir))
 
 
@@ -469,7 +498,119 @@ def table3(t: Tally, results_dir: str, cfg: TableConfig = TableConfig()) -> Tabl
                "with one effect put back (visual or tactile future of another episode, tactile delayed), and "
                "retrieval of the nearest training demo. Wilson 95 % intervals in brackets; measured by this project "
                "in pybullet." + (f" {note}" if note else ""))
-    return Table(["Provider", *(TASK_NAMES[task] for task in t.tasks), "Average"], rows, [], caption,
+    return Table(["Provider", *(TITLES[task] for task in t.tasks), "Average"], rows, [], caption,
+                 t.footer(results_dir))
+
+
+def touch_rows() -> list[tuple[str, str]]:
+    """(condition key, label) of the touch table: the baseline with touch, touch-blind and vision-only, then each
+    AFM-family condition with touch and touch-blind."""
+    rows = [("act", CONDITIONS["act"]), (f"act@{TOUCH_BLIND}", condition_label(f"act@{TOUCH_BLIND}")),
+            (VISION, VISION_LABEL)]
+    return rows + [(key, condition_label(key)) for c in FAMILY for key in (c, f"{c}@{TOUCH_BLIND}")]
+
+
+def touch_table(t: Tally, results_dir: str, cfg: TableConfig = TableConfig()) -> Table:
+    """What touch gives the policy (beyond the paper): each condition with its tactile images and touch-blind
+    (every current tactile image replaced by its sensor's no-contact image), and the vision-only baseline; rows
+    that ran nowhere are left out. The Average column pools the tasks every row shown ran."""
+    shown = [(key, label) for key, label in touch_rows() if t.total(key)]
+    shared, note = t.pooled([key for key, _ in shown], "The Average column pools")
+    rows = []
+    for key, label in shown:
+        cells = [(cell_text(*t.counts[task, key]) if (task, key) in t.counts else MISSING, "") for task in t.tasks]
+        total = t.total(key, shared)
+        rows.append((label, cells + [(cell_text(*total, cfg.average_decimals) if total else MISSING, "")]))
+    caption = ("What touch gives the policy (beyond the paper): each condition as trained, touch-blind (every "
+               "current tactile image replaced by its sensor's no-contact image; futures unchanged), and ACT "
+               "trained without tactile streams (UniVTAC's vision-only ACT). Wilson 95 % intervals in brackets; "
+               "paired tests in the pairs table; measured by this project in pybullet." + (f" {note}" if note else ""))
+    return Table(["Condition", *(TITLES[task] for task in t.tasks), "Average"], rows, [], caption,
+                 t.footer(results_dir))
+
+
+SEED_PAIRS = (("oracle", "ifm"), ("oracle", "forced-zero"), ("oracle", "zero-train"), ("ifm", "zero-train"),
+              ("oracle", "act"), ("oracle", "oracle@visual-mismatch"), ("ifm", "ifm@visual-mismatch"))
+
+
+def seed_folders(results_dir: str) -> dict[int, str]:
+    """AFM-stage seed -> its results folder: seed 0 is results_dir, seed k its seed<k>/ (evaluate.py --seed k)."""
+    found = {0: results_dir}
+    if os.path.isdir(results_dir):
+        for name in sorted(os.listdir(results_dir)):
+            folder = os.path.join(results_dir, name)
+            if name.startswith("seed") and name[4:].isdigit() and os.path.isdir(folder) and table_tasks(folder):
+                found[int(name[4:])] = folder
+    return dict(sorted(found.items()))
+
+
+def seed_tables(results_dir: str, tasks: Sequence[str]) -> tuple[Table, Table]:
+    """The AFM stage trained with several seeds from one baseline (beyond the paper): per task and condition
+    the count of every seed and their sum, then the paper's comparisons per seed and pooled over seeds (the
+    discordant episodes of every seed summed). The baseline is the same checkpoint for every seed: its seed-0
+    rollouts pair with each seed's."""
+    tallies = {k: tally(folder, tasks) for k, folder in seed_folders(results_dir).items()}
+    seeds = list(tallies)
+    base = tallies[0]
+
+    def outcomes(k: int, task: str, condition: str) -> dict[int, bool] | None:
+        t = base if condition == "act" else tallies[k]
+        return t.outcomes.get((task, condition))
+
+    count_rows = []
+    for task in tasks:
+        for condition in ("act", *FAMILY, "ifm@visual-mismatch", "oracle@visual-mismatch"):
+            cells = [tallies[k].counts.get((task, condition)) for k in seeds]
+            if not any(cells):
+                continue
+            ran = [c for c in cells if c]
+            total = (sum(k for k, _ in ran), sum(n for _, n in ran))
+            count_rows.append((f"{TITLES[task]}: {condition_label(condition)}",
+                               [(f"{c[0]}/{c[1]}" if c else MISSING, "") for c in cells] + [(cell_text(*total), "")]))
+    pair_rows = []
+    for task in tasks:
+        for a, b in SEED_PAIRS:
+            per_seed = [paired(oa, ob) if (oa := outcomes(k, task, a)) and (ob := outcomes(k, task, b)) else None
+                        for k in seeds]
+            present = [d for d in per_seed if d is not None]
+            if present:
+                pair_rows.append((f"{TITLES[task]}: {condition_label(a)} vs {condition_label(b)}",
+                                  [(paired_text(d), "") for d in (*per_seed, sum(present[1:], present[0]))]))
+    header = [*(f"seed {k}" for k in seeds)]
+    footer = base.footer(results_dir) + f"; seeds {', '.join(map(str, seeds))} from `{results_dir}/seed<k>/`"
+    counts = Table(["Task: condition", *header, "All seeds"], count_rows, [],
+                   "Successes per AFM-stage seed (the same baseline checkpoint for every seed), and over all seeds "
+                   "with the Wilson 95 % interval. Measured by this project in pybullet.", footer)
+    pairs = Table(["Task: A vs B", *header, "Pooled over seeds"], pair_rows, [],
+                  "Paired differences per AFM-stage seed, A minus B in points (only A : only B, exact McNemar p); "
+                  "pooled: discordant episodes summed over seeds. Measured by this project in pybullet.", footer)
+    return counts, pairs
+
+
+def placement_table(t: Tally, results_dir: str) -> Table:
+    """A positive control's rollouts by where the object ended: in the goal compartment (a success's place),
+    in another compartment, or in none; and the goals' share. A policy that ignores the future can place well
+    but hit the goal only as often as its one favourite compartment is the goal."""
+    rows = []
+    for (task, condition), outcomes in t.placements.items():
+        n = len(outcomes)
+        goal = sum(o["placed"] == o["goal"] for o in outcomes.values())
+        other = sum(o["placed"] is not None and o["placed"] != o["goal"] for o in outcomes.values())
+        chosen = [o["placed"] for o in outcomes.values() if o["placed"] is not None]
+        favourite = max(set(chosen), key=chosen.count) if chosen else None
+        share = f"{chosen.count(favourite)}/{len(chosen)} in compartment {favourite}" if chosen else MISSING
+        rows.append((f"{TITLES[task]}: {condition_label(condition)}",
+                     [(f"{goal}/{n}", ""), (f"{other}/{n}", ""), (f"{n - goal - other}/{n}", ""), (share, "")]))
+    goals = {}
+    for (task, _), outcomes in t.placements.items():
+        goals.setdefault(task, {e: o["goal"] for e, o in outcomes.items()})
+    spread = "; ".join(f"{TITLES[task]} goals " + ", ".join(f"{k}: {list(g.values()).count(k)}"
+                                                             for k in sorted(set(g.values())))
+                       for task, g in goals.items())
+    caption = ("Where each rollout left the object (the task's placement clauses, at the rollout's end): in the goal "
+               "compartment, in another one, in none; and the most used compartment among the placed. " + spread
+               + ". Measured by this project in pybullet.")
+    return Table(["Task: condition", "In the goal", "In another", "In none", "Most used"], rows, [], caption,
                  t.footer(results_dir))
 
 
@@ -610,11 +751,20 @@ def provider_chart(t: Tally, results_dir: str, cfg: TableConfig = TableConfig())
 # Writing every output
 # ---------------------------------------------------------------------------
 
-def write_tables(results_dir: str, tasks: Sequence[str] = tuple(TASK_NAMES),
+def table_tasks(results_dir: str) -> list[str]:
+    """The tasks a folder's tables cover: the seven tasks that have results there, else the positive controls
+    that do; a control never shares a table (or an average) with the seven."""
+    has = [t for t in TITLES if os.path.isdir(os.path.join(results_dir, t))
+           and any(os.path.isfile(results_path(results_dir, t, c)) for c in ALL_CONDITIONS)]
+    return [t for t in has if t in TASK_NAMES] or has
+
+
+def write_tables(results_dir: str, tasks: Sequence[str] | None = None,
                  cfg: TableConfig = TableConfig()) -> list[str]:
     """Regenerate table1.{md,tex}, table2.{md,tex}, pairs.{md,tex} and fig3_family.png in results_dir, and
-    table3.{md,tex} with fig_providers.png once a provider beyond the oracle has rollouts; returns their paths."""
-    t = tally(results_dir, tasks)
+    table3.{md,tex} with fig_providers.png once a provider beyond the oracle has rollouts, touch.{md,tex} once a
+    touch-blind or vision-only one has; returns their paths. tasks=None: `table_tasks`."""
+    t = tally(results_dir, table_tasks(results_dir) if tasks is None else tasks)
     outputs = {}
     for name, table in (("table1", table1(t, results_dir, cfg)), ("table2", table2(t, results_dir, cfg)),
                         ("pairs", pairs_table(t, results_dir))):
@@ -625,6 +775,16 @@ def write_tables(results_dir: str, tasks: Sequence[str] = tuple(TASK_NAMES),
         outputs["table3.md"], outputs["table3.tex"] = (f(table3(t, results_dir, cfg)).encode()
                                                        for f in (to_markdown, to_latex))
         figures["fig_providers.png"] = provider_chart
+    if t.placements:
+        outputs["placement.md"], outputs["placement.tex"] = (f(placement_table(t, results_dir)).encode()
+                                                             for f in (to_markdown, to_latex))
+    if len(seed_folders(results_dir)) > 1:
+        counts, pairs = seed_tables(results_dir, t.tasks)
+        outputs["seeds.md"] = (to_markdown(counts) + "\n" + to_markdown(pairs)).encode()
+        outputs["seeds.tex"] = (to_latex(counts) + "\n" + to_latex(pairs)).encode()
+    if any(key in (*TOUCH_BLIND_CONDITIONS, VISION) for _, key in t.counts):
+        outputs["touch.md"], outputs["touch.tex"] = (f(touch_table(t, results_dir, cfg)).encode()
+                                                     for f in (to_markdown, to_latex))
     for name, draw in figures.items():
         png = io.BytesIO()
         draw(t, results_dir, cfg).save(png, format="PNG")
@@ -731,16 +891,35 @@ def check_sim(data_dir: str, task: str, sim: sim_tasks.SimConfig) -> dict:
     return manifest
 
 
-def checkpoint_path(runs: str, preset: str, task: str, condition: str) -> str:
-    return os.path.join(train.run_dir(runs, preset, task, CONDITION_ARMS[split_condition(condition)[0]]), "final.pt")
+def checkpoint_preset(preset: str, condition: str) -> str:
+    """The preset a condition's checkpoint was trained under: a baseline is its preset's `baseline_preset`'s."""
+    arm = CONDITION_ARMS[split_condition(condition)[0]]
+    return (train.PRESETS[preset].baseline_preset or preset) if arm == "act" else preset
+
+
+def checkpoint_path(runs: str, preset: str, task: str, condition: str, seed: int = 0) -> str:
+    """RUNS/<preset>/<task>/<arm>[-seed<k>]/final.pt; baselines are seed 0, the vision-only one is act-vision."""
+    base = split_condition(condition)[0]
+    arm = CONDITION_ARMS[base]
+    folder = train.arm_folder(arm, vision_only=base == VISION)
+    return os.path.join(train.run_dir(runs, checkpoint_preset(preset, condition), task, folder,
+                                      0 if arm == "act" else seed), "final.pt")
 
 
 def check_checkpoint(path: str, condition: str, task: str, preset: str, sim: sim_tasks.SimConfig,
-                     manifest: dict) -> dict:
+                     manifest: dict, seed: int = 0) -> dict:
     """The checkpoint the paper names for `condition` (Sec. IV-C), refused (one line) unless it is
-    of that arm, task and preset, trained on these demos, for these image sizes and cameras."""
-    arm = CONDITION_ARMS[split_condition(condition)[0]]
-    ckpt = train.load_checkpoint(path, arm, task, preset)
+    of that arm, task, preset and AFM-stage seed, trained on these demos, for these image sizes and cameras,
+    with tactile streams unless the condition is the vision-only baseline."""
+    base = split_condition(condition)[0]
+    arm = CONDITION_ARMS[base]
+    ckpt = train.load_checkpoint(path, arm, task, checkpoint_preset(preset, condition))
+    if arm != "act" and ckpt.get("seed", 0) != seed:
+        raise ValueError(f"{path}: trained with --seed {ckpt.get('seed', 0)}, this evaluation asks for --seed {seed}")
+    if bool(ckpt["act_config"]["tactile"]) == (base == VISION):
+        raise ValueError(f"{path}: reads tactile streams {ckpt['act_config']['tactile']}; condition {condition} "
+                         + ("is the vision-only baseline (train it with --set act.tactile=[])" if base == VISION
+                            else "needs the tactile ones (a vision-only checkpoint is evaluated as 'vision')"))
     cfg = ckpt["preset_config"]
     sizes = {"image_size": (tuple(cfg["image_size"]), tuple(sim.image_size)),
              "tactile_size": (tuple(cfg["tactile_size"]), tuple(sim.tactile_config().size))}
@@ -788,10 +967,12 @@ class EncodedReference:
 
 
 def future_inputs(condition: str, reference: EncodedReference | None, p: int) -> dict:
-    """The only per-condition difference in a rollout: what the future memory is given (Sec. IV-C)."""
-    if condition == "forced-zero":
+    """The only per-condition difference in a rollout but touch-blind's: what the future memory is given
+    (Sec. IV-C)."""
+    base = split_condition(condition)[0]
+    if base == "forced-zero":
         return {"forced_zero": True}                  # the AFM checkpoint with every slot zeroed
-    if split_condition(condition)[0] in ORACLE_CONDITIONS:
+    if base in ORACLE_CONDITIONS:
         return {"future_features": reference.at(p)}
     return {}                                         # baseline: no future; Zero-Train: its own literal zeros
 
@@ -826,6 +1007,7 @@ class Trace:
     steps: int                                 # policy calls made
     actions: np.ndarray                        # (steps, 8) executed, un-normalised
     frames: list[dict[str, np.ndarray]]        # observed images per call (+ the last), when captured
+    outcome: dict | None = None                # Task.outcome at the end (positive controls only)
 
 
 def rollouts(envs: Sequence[sim_tasks.Env], policy: act.ACTPolicy, stats: dict, condition: str,
@@ -845,6 +1027,7 @@ def rollouts(envs: Sequence[sim_tasks.Env], policy: act.ACTPolicy, stats: dict, 
                              f"{env.cameras}")
     references = references or [None] * len(envs)
     capture = capture or [False] * len(envs)
+    blind = split_condition(condition)[1] == TOUCH_BLIND
     aggregators = [act.ChunkAggregator.from_config(policy.cfg) for _ in envs]
     obs = [env.reset(seed) for env, seed in zip(envs, seeds)]
     actions: list[list[np.ndarray]] = [[] for _ in envs]
@@ -854,7 +1037,8 @@ def rollouts(envs: Sequence[sim_tasks.Env], policy: act.ACTPolicy, stats: dict, 
         for i in running:                                                                          # loop condition
             if capture[i]:
                 frames[i].append(obs[i]["images"])
-        chunks = policy_chunks(policy, [obs[i] for i in running], stats,
+        seen = [touch_blind(obs[i], envs[i]) if blind else obs[i] for i in running]
+        chunks = policy_chunks(policy, seen, stats,
                                [future_inputs(condition, references[i], envs[i].calls) for i in running])
         for i, chunk in zip(running, chunks):
             a = aggregators[i](chunk).numpy() * stats["action_std"] + stats["action_mean"]  # undo the normalisation
@@ -863,8 +1047,16 @@ def rollouts(envs: Sequence[sim_tasks.Env], policy: act.ACTPolicy, stats: dict, 
     for i in range(len(envs)):
         if capture[i]:
             frames[i].append(obs[i]["images"])
-    return [Trace(env.success(), env.calls, np.array(a, np.float32).reshape(-1, 8), f)
+    return [Trace(env.success(), env.calls, np.array(a, np.float32).reshape(-1, 8), f, env.task.outcome(env))
             for env, a, f in zip(envs, actions, frames)]
+
+
+def touch_blind(obs: dict, env: sim_tasks.Env) -> dict:
+    """The observation with each current tactile image replaced by its sensor's no-contact image (a fixed image
+    per sensor and configuration, never the episode's own frame); cameras and qpos are the same objects."""
+    cfg = env.sim.tactile_config()
+    blank = {n: tactile.no_contact_image(cfg, side) for n, side in zip(oracle.TACTILE_STREAMS, ("left", "right"))}
+    return {**obs, "images": {**obs["images"], **blank}}
 
 
 def rollout(env: sim_tasks.Env, policy: act.ACTPolicy, stats: dict, condition: str, seed: int, horizon: int,
@@ -1028,7 +1220,7 @@ def provide(job: Job, policy: act.ACTPolicy, env: sim_tasks.Env) -> tuple[oracle
         return reference, {"provider": "retrieval", "camera_demo": demo, "tactile_demo": demo, "tactile_shift": 0}
     own = load(job.episode, job.seed)
     donor = load(spec["donor"], spec["donor_seed"]) if "donor" in spec else None
-    reference = {"oracle": lambda: own,
+    reference = {"oracle": lambda: own, TOUCH_BLIND: lambda: own,
                  "visual-mismatch": lambda: oracle.visual_mismatch(own, donor),
                  "tactile-mismatch": lambda: oracle.tactile_mismatch(own, donor),
                  "tactile-shift": lambda: oracle.tactile_shift(own, spec["shift"])}[spec["provider"]]()
@@ -1063,7 +1255,7 @@ def run_group(jobs: tuple[Job, ...]) -> list[tuple[Job, RolloutResult]]:
                                        seconds=round(seconds * trace.steps / max(1, calls), 3),
                                        checkpoint=job.checkpoint_sha, predicate_version=env.task.predicate_version,
                                        condition=job.condition, mapping=job.mapping, horizon=job.horizon,
-                                       future=future)))
+                                       future=future, outcome=trace.outcome)))
     return out
 
 
@@ -1099,7 +1291,7 @@ def plan_future(condition: str, task: str, episodes: Sequence[int], train_episod
         manifest = storage.load_manifest(cfg.data, task)["episodes"]
         library = [(e, manifest[str(e)]["seed"]) for e in train_episodes]
         return {e: {"provider": provider, "library": library} for e in episodes}
-    if provider in ("oracle", "tactile-shift"):
+    if provider in ("oracle", "tactile-shift", TOUCH_BLIND):
         extra = {"shift": cfg.tactile_shift} if provider == "tactile-shift" else {}
         plans = {e: {"provider": provider, **extra} for e in episodes}
     else:
@@ -1136,8 +1328,8 @@ def plan_task(task: str, conditions: Sequence[str], episodes: Sequence[int], cfg
     horizon = min(sim_tasks.get_task(task).horizon, cfg.max_calls or sim_tasks.get_task(task).horizon)
     jobs = []
     for condition in conditions:
-        path = checkpoint_path(cfg.runs, cfg.preset, task, condition)
-        ckpt = check_checkpoint(path, condition, task, cfg.preset, sim, manifest)
+        path = checkpoint_path(cfg.runs, cfg.preset, task, condition, cfg.seed)
+        ckpt = check_checkpoint(path, condition, task, cfg.preset, sim, manifest, cfg.seed)
         futures = plan_future(condition, task, episodes, ckpt["data"]["train_episodes"], cfg, mapping["episodes"])
         sha = file_sha12(path)
         results = results_path(cfg.results, task, condition)
@@ -1236,18 +1428,31 @@ def bench(tasks: Sequence[str], conditions: Sequence[str], episodes: Sequence[in
 
 def parse_tasks(text: str) -> list[str]:
     tasks = list(TASK_NAMES) if text == "all" else [t.strip() for t in text.split(",")]
-    unknown = [t for t in tasks if t not in TASK_NAMES]
+    unknown = [t for t in tasks if t not in TITLES]
     if unknown:
-        raise ValueError(f"--task {','.join(unknown)}: unknown task; valid: all, {', '.join(TASK_NAMES)}")
+        raise ValueError(f"--task {','.join(unknown)}: unknown task; valid: all, {', '.join(TASK_NAMES)}; "
+                         f"controls (never in 'all'): {', '.join(CONTROL_NAMES)}")
+    if set(tasks) & set(TASK_NAMES) and set(tasks) & set(CONTROL_NAMES):
+        raise ValueError(f"--task {text}: evaluate a positive control on its own (its own --results), never "
+                         "beside the seven tasks, so that no average mixes them")
     return tasks
 
 
 def parse_conditions(text: str) -> list[str]:
     conditions = [c.strip() for c in text.split(",")]
-    unknown = [c for c in conditions if c not in CONDITIONS]
+    unknown = [c for c in conditions if c not in (*CONDITIONS, VISION)]
     if unknown or len(set(conditions)) != len(conditions):
-        raise ValueError(f"--conditions {text}: use distinct names from {', '.join(CONDITIONS)}")
+        raise ValueError(f"--conditions {text}: use distinct names from {', '.join(CONDITIONS)} or {VISION} "
+                         f"(the vision-only baseline)")
     return conditions
+
+
+def without_touch(conditions: list[str]) -> list[str]:
+    """--touch-blind: each condition as <condition>@touch-blind (its future, if any, is the oracle's)."""
+    if VISION in conditions or any("@" in c for c in conditions):
+        raise ValueError("--touch-blind: blinds the tactile inputs of the five Table 1 conditions with the oracle "
+                         "future; the vision-only baseline has none and the providers are another question")
+    return [f"{c}@{TOUCH_BLIND}" for c in conditions]
 
 
 def with_providers(conditions: list[str], text: str) -> list[str]:
@@ -1270,6 +1475,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--providers", default="oracle",
                         help="futures for the ifm and oracle conditions (beyond the paper): comma list of "
                              + ", ".join(PROVIDERS) + "; results of non-oracle ones go to <condition>@<provider>.jsonl")
+    parser.add_argument("--touch-blind", action="store_true",
+                        help="beyond the paper: every current tactile image replaced by its sensor's no-contact "
+                             f"image; results go to <condition>@{TOUCH_BLIND}.jsonl")
+    parser.add_argument("--seed", type=int, default=EvalConfig.seed,
+                        help="AFM-stage seed of the AFM-family checkpoints (train.py --seed); other than 0 the "
+                             "results go to RESULTS/seed<k>/")
     parser.add_argument("--tactile-shift", type=int, default=EvalConfig.tactile_shift,
                         help="tactile-shift provider: stored frames the tactile futures lag behind vision")
     parser.add_argument("--episodes", default=None, help="episodes, e.g. 50-99 (default: the task's --split)")
@@ -1298,7 +1509,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     try:
         if args.tables_only:
-            paths = write_tables(args.results, parse_tasks(args.task or "all"))
+            paths = write_tables(args.results, parse_tasks(args.task) if args.task else None)
             print(open(os.path.join(args.results, "table1.md")).read())
             print("wrote " + ", ".join(paths))
             return 0
@@ -1321,9 +1532,15 @@ def main(argv: Sequence[str] | None = None) -> int:
             print(f"wrote {args.fig2} ({tasks[0]}, episode {episode})")
             return 0
         results = args.results if args.split == "eval" else os.path.join(args.results, args.split)
+        if args.seed < 0:
+            raise ValueError(f"--seed {args.seed}: must be >= 0")
+        results = os.path.join(results, f"seed{args.seed}") if args.seed else results
         cfg = EvalConfig(preset=args.preset, data=args.data, runs=args.runs, results=results, workers=args.workers,
-                         envs=args.envs, tactile_shift=args.tactile_shift, max_calls=args.max_calls, gif=args.gif)
+                         envs=args.envs, tactile_shift=args.tactile_shift, max_calls=args.max_calls, gif=args.gif,
+                         seed=args.seed)
         conditions = with_providers(parse_conditions(args.conditions), args.providers)
+        if args.touch_blind:
+            conditions = without_touch(conditions)
         episodes = sim_tasks.parse_episodes(args.episodes) if args.episodes else None
         if args.bench:
             bench(tasks, conditions,

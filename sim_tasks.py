@@ -179,12 +179,20 @@ PRESET_SIZES: dict[str, tuple[tuple[int, int], tuple[int, int]]] = {
 
 # ----------------------------------------------------------------------------- task registry
 
-TASKS: dict[str, "Task"] = {}
+TASKS: dict[str, "Task"] = {}      # the paper's seven, in Table 1's row order: every "all" and every average
+CONTROLS: dict[str, "Task"] = {}   # not in the paper: positive controls, trained and evaluated like a task, never
+                                   # part of "all" or of the seven-task averages (their own row and table)
 
 
 def register(cls):
     """Class decorator: instantiate a Task subclass and file it under its name."""
     TASKS[cls.name] = cls()
+    return cls
+
+
+def register_control(cls):
+    """Class decorator: a positive control, filed apart from the seven tasks."""
+    CONTROLS[cls.name] = cls()
     return cls
 
 
@@ -232,11 +240,18 @@ class Task:
     def on_physics_step(self, env: "Env") -> None:
         """Task mechanics applied after every physics step (e.g. a lock), so no state outside them is ever seen."""
 
+    def outcome(self, env: "Env") -> dict | None:
+        """What a rollout's record notes beyond success (a positive control: the goal and where the object
+        went); None for the seven tasks, whose records carry nothing more."""
+        return None
+
 
 def get_task(name: str) -> Task:
-    if name not in TASKS:
-        raise ValueError(f"unknown task {name!r}; valid tasks: {', '.join(TASKS)}")
-    return TASKS[name]
+    if name in TASKS:
+        return TASKS[name]
+    if name in CONTROLS:
+        return CONTROLS[name]
+    raise ValueError(f"unknown task {name!r}; valid tasks: {', '.join(TASKS)}; controls: {', '.join(CONTROLS)}")
 
 
 def make_env(task: str, sim: SimConfig | None = None) -> "Env":
@@ -849,9 +864,13 @@ class PutShelf(Task):
         return dict(bottle=bottle, board=board, target=np.array([xs, ys, bz + self.height / 2]))
 
     def predicate(self, env):
+        return self.placed_at(env, env.scene["target"])
+
+    def placed_at(self, env, target) -> bool:
+        """The predicate's clauses relative to a compartment centre `target` on the board."""
         s = env.scene
         pos, _ = env.body_pose(s["bottle"])
-        return bool(np.all(np.abs(pos - s["target"]) < self.tol)
+        return bool(np.all(np.abs(pos - target) < self.tol)
                     and tilt_deg(env, s["bottle"]) < self.max_tilt
                     and env.released(s["bottle"])
                     and env.body_speed(s["bottle"]) < self.max_speed)
@@ -877,6 +896,57 @@ class PutShelf(Task):
         yield from lift(env, 0.08)
         yield from hold_still(env)
 
+
+
+@register_control
+class PutShelfChoice(PutShelf):
+    """Positive control (not in the paper): Put Shelf with three identical compartments side by side.
+
+    The target compartment is drawn from the episode's seed *after* the scene,
+    so the scene never depends on it, and nothing in the scene marks it: the
+    initial observation (every camera, both tactile images, qpos) is bitwise
+    the same whichever compartment is the goal. Only a demo of this episode,
+    the oracle future, shows where the bottle goes. A policy that ignores the
+    future can at best place into one compartment on every episode (about one
+    in three); one that reads the future's content can do better. The control
+    asks whether the future interface carries content at all; it is never part
+    of the seven tasks' averages.
+
+    Shelf: three compartments of Put Shelf's inner width (0.096) sharing 0.01
+    walls (centres 0.106 apart), one board and back wall, at x in [0.56, 0.62],
+    y in [-0.01, 0.01]; the bottle starts as in Put Shelf. Success is Put
+    Shelf's predicate (version 2) relative to the target compartment's centre,
+    so a bottle placed in another compartment (0.106 away) fails.
+    """
+    name = "put_shelf_choice"
+    predicate_text = ("Put Shelf's predicate relative to the target compartment (one of three, drawn from the seed, "
+                      "shown by nothing in the scene)")
+    n_compartments = 3
+    pitch = 2 * PutShelf.inner_half + 0.01
+    goal: int | None = None               # tests: force the target compartment (the scene is drawn unchanged)
+
+    def build(self, env, rng):
+        xs, ys = rng.uniform(0.56, 0.62), rng.uniform(-0.01, 0.01)
+        start = (rng.uniform(0.38, 0.45), rng.uniform(-0.12, 0.12))
+        goal = int(rng.integers(self.n_compartments))    # drawn last: nothing above depends on it
+        if self.goal is not None:
+            goal = self.goal
+        pink = (0.9, 0.45, 0.6, 1)
+        bz, d, h, k = self.board_z, self.depth, self.wall_h, self.n_compartments
+        half_width = k * self.pitch / 2 + 0.005
+        board = add_box(env, (xs, ys, bz / 2), (d, half_width, bz / 2), pink)
+        for i in range(k + 1):                           # k + 1 walls, the outer two and the k - 1 dividers
+            add_box(env, (xs, ys + (i - k / 2) * self.pitch, bz + h / 2), (d, 0.005, h / 2), pink)
+        add_box(env, (xs + d + 0.005, ys, bz + h / 2), (0.005, half_width, h / 2), pink)
+        bottle = add_cylinder(env, (*start, self.height / 2), self.radius, self.height, BOTTLE_RGBA, self.mass)
+        targets = [np.array([xs, ys + (i - (k - 1) / 2) * self.pitch, bz + self.height / 2]) for i in range(k)]
+        return dict(bottle=bottle, board=board, goal=goal, targets=targets, target=targets[goal])
+
+    def outcome(self, env):
+        """The goal and the compartment the bottle stands placed in now (Put Shelf's clauses; None: in none)."""
+        s = env.scene
+        placed = next((i for i, target in enumerate(s["targets"]) if self.placed_at(env, target)), None)
+        return {"goal": s["goal"], "placed": placed}
 
 
 @register
@@ -1695,7 +1765,7 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     try:
         if args.list:
-            for t in TASKS.values():
+            for t in (*TASKS.values(), *CONTROLS.values()):
                 print(f"{t.name:13s} cameras={','.join(t.cameras):18s} horizon={t.horizon:4d}  v{t.predicate_version}: "
                       f"{t.predicate_text}")
             return 0

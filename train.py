@@ -98,6 +98,8 @@ class Preset:
     clip: float = 1.0
     diag_every: int = 100
     ckpt_every: int = 500
+    baseline_preset: str | None = None   # the preset whose trained baseline the AFM family starts from (None:
+                                         # this one); a preset that only re-runs the AFM stage names another
 
     def validate(self) -> None:
         """The model configs validate themselves when built; what is left is the protocol's own numbers."""
@@ -123,6 +125,13 @@ PRESETS: dict[str, Preset] = {
         act=act.ACTConfig(hidden_dim=128, dim_feedforward=512),
         train_future_encoders=False, act_steps=1800, act_batch=32, act_lr=1e-4, afm_steps=500, micro_batch=16,
         lr=1e-4, gate_lr=4e-3, diag_every=50, ckpt_every=100),
+    # the paper's AFM-stage budget (Sec. IV-D: 2000 steps, lr 1e-5, gate lr 1e-3) at the cpu model size,
+    # from the cpu preset's baseline: the same checkpoint the cpu AFM family starts from
+    "cpu_afm2000": dataclasses.replace(
+        PAPER, name="cpu_afm2000", image_size=sim_tasks.PRESET_SIZES["cpu"][0],
+        tactile_size=sim_tasks.PRESET_SIZES["cpu"][1], act=act.ACTConfig(hidden_dim=128, dim_feedforward=512),
+        train_future_encoders=False, act_steps=1800, act_batch=32, act_lr=1e-4, micro_batch=16, diag_every=50,
+        baseline_preset="cpu"),
     # tests only: seconds per run
     "smoke": dataclasses.replace(
         PAPER, name="smoke", image_size=sim_tasks.PRESET_SIZES["smoke"][0],
@@ -161,6 +170,8 @@ WHY = {  # printed beside each deviation when a run starts
     "augment_shift": "from-scratch encoders on 40-50 demos overfit; random shift is DrQ's and Diffusion Policy's "
                      "remedy (training only; cameras, not tactile pads; off in the AFM family, whose current "
                      "encoders are frozen and cached)",
+    "baseline_preset": "re-runs only the AFM stage, from that preset's baseline checkpoint",
+    "act.tactile": "vision-only ACT (UniVTAC's Table I ablation): no tactile stream is read",
     "diag_every": "shorter run",
     "ckpt_every": "shorter run, resumable more often",
 }
@@ -458,8 +469,20 @@ def code_version() -> str:
     return digest.hexdigest()[:12]
 
 
-def run_dir(runs: str, preset: str, task: str, arm: str) -> str:
-    return os.path.join(runs, preset, task, arm)
+def run_dir(runs: str, preset: str, task: str, arm: str, seed: int = 0) -> str:
+    """RUNS/<preset>/<task>/<arm>, or <arm>-seed<k> for a stage seed k other than 0."""
+    return os.path.join(runs, preset, task, arm if seed == 0 else f"{arm}-seed{seed}")
+
+
+def arm_folder(arm: str, vision_only: bool = False) -> str:
+    """A run's folder name: the arm's, and act-vision for a baseline trained without tactile streams."""
+    return "act-vision" if arm == "act" and vision_only else arm
+
+
+def baseline_path(runs: str, preset: Preset, task: str) -> str:
+    """The baseline checkpoint every AFM-family run of `preset` starts from, whatever its own seed: the
+    seed-0 baseline of `baseline_preset` (default: of `preset` itself)."""
+    return os.path.join(run_dir(runs, preset.baseline_preset or preset.name, task, "act"), "final.pt")
 
 
 def save_checkpoint(obj: dict, path: str) -> None:
@@ -467,7 +490,7 @@ def save_checkpoint(obj: dict, path: str) -> None:
 
 
 def checkpoint_meta(arm: str, task: str, preset: Preset, step: int, model: act.ACTPolicy, norm: dict,
-                    demos_sha: str, episodes, baseline_sha: str | None) -> dict:
+                    demos_sha: str, episodes, baseline_sha: str | None, seed: int = 0) -> dict:
     """What every checkpoint carries so evaluate.py can refuse a mismatched one (and, for the AFM
     family, the sha256 of the baseline checkpoint it was initialised from)."""
     return {"arm": arm, "task": task, "preset": preset.name, "preset_config": dataclasses.asdict(preset),
@@ -475,7 +498,7 @@ def checkpoint_meta(arm: str, task: str, preset: Preset, step: int, model: act.A
             "afm_config": dataclasses.asdict(model.afm_cfg) if model.afm_cfg else None,
             "step": step, "norm": {k: v.tolist() for k, v in norm.items()},
             "data": {"demos_sha256": demos_sha, "train_episodes": [int(e) for e in episodes]},
-            "baseline_sha256": baseline_sha, "code_version": code_version()}
+            "baseline_sha256": baseline_sha, "seed": seed, "code_version": code_version()}
 
 
 def load_checkpoint(path: str, arm: str | None = None, task: str | None = None, preset: str | None = None) -> dict:
@@ -558,9 +581,9 @@ class Run:
     baseline_sha: str | None         # sha256 of the baseline checkpoint (AFM family), recorded in every checkpoint
 
 
-def run_paths(runs: str, preset: Preset, task: str, st: Stage) -> Run:
-    out_dir = run_dir(runs, preset.name, task, st.arm)
-    base = os.path.join(run_dir(runs, preset.name, task, "act"), "final.pt")
+def run_paths(runs: str, preset: Preset, task: str, st: Stage, seed: int = 0) -> Run:
+    out_dir = run_dir(runs, preset.name, task, arm_folder(st.arm, vision_only=not preset.act.tactile), seed)
+    base = baseline_path(runs, preset, task)
     sha = storage.file_sha256(base) if st.from_baseline and os.path.isfile(base) else None
     return Run(out_dir, os.path.join(out_dir, "final.pt"), os.path.join(out_dir, "resume.pt"),
                os.path.join(out_dir, "log.jsonl"), base, sha)
@@ -580,7 +603,7 @@ def build_policy(st: Stage, task: str, preset: Preset, run: Run, demos_sha: str,
     normalisation statistics it keeps); returns (policy, normalisation)."""
     if not st.from_baseline:
         return act.ACTPolicy(act_config(preset, task), st.arm), norm
-    base = load_checkpoint(run.baseline, "act", task, preset.name)
+    base = load_checkpoint(run.baseline, "act", task, preset.baseline_preset or preset.name)
     if base["data"]["demos_sha256"] != demos_sha:
         raise ValueError(f"{run.baseline}: baseline was trained on other demos (demos_sha256 differs); "
                          f"retrain it with `python train.py --arm act --task {task} --preset {preset.name}`")
@@ -646,7 +669,11 @@ def train(arm: str, task: str, preset: Preset, data_dir: str, runs: str, seed: i
     """Train one arm on one task (on `episodes`, default its training split); returns the final checkpoint path."""
     log = log or functools.partial(print, flush=True)
     st = stage(preset, arm, steps)
-    run = run_paths(runs, preset, task, st)
+    if arm == "act" and preset.baseline_preset:
+        raise ValueError(f"--preset {preset.name} re-runs only the AFM stage from the {preset.baseline_preset} "
+                         f"baseline; train that with `python train.py --arm act --task {task} --preset "
+                         f"{preset.baseline_preset}`")
+    run = run_paths(runs, preset, task, st, seed)
     os.makedirs(run.out_dir, exist_ok=True)
     if resume and already_trained(run, st, task, preset):
         log(f"[{arm} {task}] {run.final} is already trained to step {st.steps}: nothing to resume")
@@ -662,7 +689,7 @@ def train(arm: str, task: str, preset: Preset, data_dir: str, runs: str, seed: i
     if not st.from_baseline and dd.device.type == "cpu":
         conv_weights_in_run_layout(model, optimizer, preset)
     meta = functools.partial(checkpoint_meta, arm, task, preset, model=model, norm=norm, demos_sha=demos_sha,
-                             episodes=episodes, baseline_sha=run.baseline_sha)
+                             episodes=episodes, baseline_sha=run.baseline_sha, seed=seed)
     fit(st, preset, model, optimizer, scheduler, demos, norm, seed, start, dd, run, meta, log, task)
     if dd.main:
         save_checkpoint(meta(step=st.steps) | {"model": model.state_dict()}, run.final)
@@ -848,13 +875,16 @@ def parse_args(argv=None) -> argparse.Namespace:
     ap.add_argument("--bench", action="store_true",
                     help="print samples/s of each --arm (default all) at --preset on 2 fresh demos of --task "
                          "(--steps, default 20; nothing is kept)")
-    ap.add_argument("--task", default="put_shelf", choices=(*TASK_NAMES, "all"))
+    ap.add_argument("--task", default="put_shelf", choices=(*TASK_NAMES, *sim_tasks.CONTROLS, "all"),
+                    help="a task, a positive control (never part of 'all'), or all seven tasks")
     ap.add_argument("--preset", default="cpu", choices=sorted(PRESETS))
     ap.add_argument("--data", default="data", help="demo folder (data/<task>/episode_<e>.hdf5 + manifest.json)")
     ap.add_argument("--runs", default="runs", help="checkpoints and logs go to RUNS/<preset>/<task>/<arm>/")
     ap.add_argument("--episodes", default=None, help="training episodes, e.g. 0-39 (default: the task's split)")
     ap.add_argument("--steps", type=int, default=None, help="optimizer steps (default: the preset's)")
-    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--seed", type=int, default=0,
+                    help="the stage's seed (its samples, dropout and CVAE noise); other than 0 the run is "
+                         "RUNS/<preset>/<task>/<arm>-seed<k>; the AFM family always starts from the seed-0 baseline")
     ap.add_argument("--resume", action="store_true", help="continue from RUNS/.../resume.pt")
     ap.add_argument("--workers", type=int, default=max(1, min(2, os.cpu_count() or 1)),
                     help="recorder processes if demos must be recorded first")
@@ -901,13 +931,15 @@ def run_task(args: argparse.Namespace, preset: Preset, task: str, arms: tuple[st
         needed = sorted(set(episodes) | set(splits["dev"]) | set(splits["eval"]))
     if not torchrun:
         ensure_demos(task, preset, args.data, needed, args.workers)
-    base = os.path.join(run_dir(args.runs, preset.name, task, "act"), "final.pt")
+    base = baseline_path(args.runs, preset, task)
+    if preset.baseline_preset:
+        arms = tuple(a for a in arms if a != "act")
     if "act" not in arms and not os.path.isfile(base):
-        if torchrun:
+        if torchrun or preset.baseline_preset:
             raise FileNotFoundError(f"{base}: no baseline checkpoint; train it first (python train.py --arm act "
-                                    f"--task {task} --preset {preset.name})")
-        print(f"no baseline checkpoint at {base}: training UniVTAC-ACT* (--arm act) first")
-        train("act", task, preset, args.data, args.runs, args.seed, resume=args.resume, episodes=episodes)
+                                    f"--task {task} --preset {preset.baseline_preset or preset.name})")
+        print(f"no baseline checkpoint at {base}: training UniVTAC-ACT* (--arm act, seed 0) first")
+        train("act", task, preset, args.data, args.runs, 0, resume=args.resume, episodes=episodes)
     for arm in arms:
         train(arm, task, preset, args.data, args.runs, args.seed, args.steps, args.resume, episodes)
 

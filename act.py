@@ -11,7 +11,7 @@ plus the evaluation switch ``forced_zero=True`` (AFM Forced-Zero): every slot ze
 
 The AFM family starts from a trained baseline: ``ACTPolicy.from_baseline``.
 
-Three known quirks of the public ACT code (SPEC section 7), and what this file does:
+Three known quirks of the public ACT code, and what this file does:
   1. ACT reads the FIRST decoder layer's output (hs[0]), so 6 of its 7 decoder layers never
      touch the loss. We read the LAST layer: the paper's model is a 7-layer decoder
      (TransformerDecoder.forward; test_decoder_reads_last_layer).
@@ -313,7 +313,7 @@ def kl_divergence(mu: Tensor, logvar: Tensor) -> Tensor:
 class ACTPolicy(nn.Module):
     """ACT with per-stream ResNet-18 encoders; the AFM family adds the future memory of afm.py.
 
-    Inputs (CONTRACT.md): qpos (B, 8) normalised; images name -> (B, 3, H, W) in [0, 1];
+    Inputs (the contract `preprocess` fixes): qpos (B, 8) normalised; images name -> (B, 3, H, W) in [0, 1];
     actions (B, chunk, 8) normalised; is_pad (B, chunk) bool; future name -> (B, N, 3, H, W)
     plus 'phase' (B, N) and 'mask' (B, N) bool. Output 'a_hat' (B, chunk, 8) normalised.
     """

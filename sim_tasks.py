@@ -8,7 +8,7 @@ scripted experts (put_shelf, pull_out_key, lift_bottle, insert_hdmi,
 insert_hole, insert_tube, lift_can: the paper's order), and the HDF5 demo
 recorder with replay verification.
 
-Rates (CONTRACT.md): physics 240 Hz, policy 10 Hz (24 physics steps per policy
+Rates: physics 240 Hz, policy 10 Hz (24 physics steps per policy
 call), one stored demo frame every 2 policy calls, so frame t is the
 observation of policy call 2t and Eq. 2 (tau_ref = floor(p / 2)) aligns exactly.
 An action is 7 arm joint position targets (rad) + the gripper opening width (m).
@@ -80,7 +80,7 @@ def load_panda(client: int, base_pos=(0.0, 0.0, 0.0), lowpoly: bool = True) -> i
 
     URDF <mimic> is ignored by pybullet, so the two fingers are tied with a
     JOINT_GEAR constraint of ratio -1; finger friction is raised with friction
-    anchors so grasps hold (SPEC section 4).
+    anchors so grasps hold.
     """
     urdf = lowpoly_panda_urdf() if lowpoly else os.path.join(pybullet_data.getDataPath(), "franka_panda/panda.urdf")
     robot = p.loadURDF(urdf, base_pos, useFixedBase=True, flags=p.URDF_USE_SELF_COLLISION_EXCLUDE_PARENT,
@@ -271,7 +271,7 @@ class Env:
     The same code path serves demo recording and policy rollouts, so a policy
     sees at evaluation exactly what it was trained on. Reset rebuilds the
     world (resetSimulation), which makes the same seed and actions bitwise
-    reproducible (SPEC section 4; saveState/restoreState is not).
+    reproducible (saveState/restoreState with active contacts is not).
     A second physics-free client holds a copy of the robot for IK, so the
     expert's kinematics never touch the simulated state.
     """
@@ -544,7 +544,7 @@ def add_compound(env: Env, boxes: Boxes, pos, orn, rgba, mass: float = 0.0, fric
     """One rigid body made of boxes (centres in the body frame); static when mass is 0.
 
     Holes, slots and the plug are unions of boxes: exact clearances, and a
-    static 4-box hole takes pegs down to 0.2 mm clearance (SPEC section 4).
+    static 4-box hole takes pegs down to 0.2 mm clearance.
     """
     c, n = env.client, len(boxes)
     centres, halfs = [list(b[0]) for b in boxes], [list(b[1]) for b in boxes]
@@ -1132,7 +1132,7 @@ class LiftBottle(Task):
         s = env.scene
         b = s["bottle"]
         pos, _ = env.body_pose(b)
-        grasp_z = self.height - 0.035                 # palm underside clears the top (SPEC section 4)
+        grasp_z = self.height - 0.035                 # the palm sits ~0.040 m above the grasp target
         down = top_down(0.0)
         gx, gy = grasp_xy(pos, 0.0, self.grasp_offset)
         yield from move_to(env, (gx, gy, grasp_z + 0.08), down, width=PANDA_MAX_WIDTH)
@@ -1211,7 +1211,7 @@ class InsertionTask(Task):
     tip_local = (0.0, 0.0, 0.0)          # object geometry in its body frame
     top_local = (0.0, 0.0, 0.0)
     axis_local = (0.0, 0.0, 1.0)
-    grasp_depth = 0.035                  # the palm underside clears the top (SPEC section 4)
+    grasp_depth = 0.035                  # the palm sits ~0.040 m above the grasp target
     symmetric = True
     insert_depth = 0.045                 # how far the expert pushes the tip past the mouth
     hover = 0.006                        # tip stand-off above the mouth while servoing
@@ -1567,7 +1567,7 @@ def verify(task: str, sim: SimConfig, ep: Episode) -> bool:
     """Replay the recorded per-call actions from the same reset in a fresh simulation.
 
     Kept only if it succeeds again and ends in the bitwise-same world state
-    (pybullet is deterministic after a rebuild, SPEC section 4).
+    (pybullet is deterministic after a rebuild).
     """
     with make_env(task, sim) as fresh:
         again = replay(fresh, ep.seed, ep.action_calls)

@@ -1,4 +1,4 @@
-"""On-disk formats, defined once: the demo files and their manifest (SPEC section 5), atomic writes.
+"""On-disk formats, defined once: the demo files and their manifest (README: "Demos"), atomic writes.
 
 The recorder (`sim_tasks.py`), the oracle, training and evaluation read and
 write demos only through this module:

@@ -1,4 +1,4 @@
-"""GelSight-style tactile images synthesised from pybullet depth (SPEC section 6).
+"""GelSight-style tactile images synthesised from pybullet depth.
 
 The paper's policies read a left and a right tactile RGB image per frame
 (UniVTAC: GelSight Mini, an in-sensor depth camera whose height map Taxim
@@ -17,8 +17,10 @@ pad gets a virtual one:
 The sensor only reads the simulation (link and body poses, one camera image),
 so a demo replays bitwise identically whether or not it is rendered.
 
-`python tactile.py --bench | --calibrate | --gallery out.png` prints the speed,
-the depth-vs-physics agreement table, or writes the labelled gallery.
+`python -m tools.tactile_images --bench | --calibrate | --gallery out.png`
+prints the speed, the depth-vs-physics agreement table, or writes the labelled
+gallery (`main` here, given the robot rig by its caller: this module never
+imports sim_tasks, which imports it).
 """
 from __future__ import annotations
 
@@ -308,7 +310,7 @@ class TactileSensor:
                                                flags=p.ER_SEGMENTATION_MASK_OBJECT_AND_LINKINDEX,
                                                physicsClientId=self.client)
         depth, seg = np.asarray(depth, dtype=np.float64).reshape(H, W), np.asarray(seg).reshape(H, W)
-        z = self.far * self.near / (self.far - (self.far - self.near) * depth)   # SPEC 4: buffer -> metric depth
+        z = self.far * self.near / (self.far - (self.far - self.near) * depth)   # perspective depth buffer -> metric depth
         other = (seg >= 0) & ((seg & 0xFFFFFF) != self.body) & (depth < 1.0)      # only other bodies count
         pen = np.where(other, np.clip(D - z, 0.0, self.cfg.depth_range), 0.0)
         return pen, np.where(pen > 0, seg, -1)
@@ -646,10 +648,3 @@ def main(argv: list[str] | None, rig: Rig) -> int:
         write_gallery(args.gallery, rig, cfg)
         print(f"wrote {args.gallery} ({os.path.getsize(args.gallery) / 1024:.0f} kB)")
     return 0
-
-
-if __name__ == "__main__":
-    # Run as a script, the tools need the robot: the library never imports sim_tasks (which imports it), the
-    # command does, and runs sim_tasks' copy of this module so that one set of classes is in play.
-    import sim_tasks
-    sys.exit(sim_tasks.tactile.main(sys.argv[1:], sim_tasks.panda_rig))

@@ -22,18 +22,17 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import ctypes
 import functools
 import dataclasses
 import hashlib
 import json
 import math
 import os
-import platform
 import sys
 import tempfile
 import time
 from dataclasses import dataclass, field
+from typing import Iterator
 
 import numpy as np
 import torch
@@ -44,6 +43,7 @@ import afm
 import oracle
 import sim_tasks
 import storage
+from speedups import conv_weights_in_run_layout, keep_freed_memory, machine
 
 TASK_NAMES = tuple(sim_tasks.TASKS)   # registered in the paper's Table 1 row order
 ARMS = act.ARMS                        # act = UniVTAC-ACT*, then the AFM family
@@ -67,7 +67,7 @@ def split_episodes(task: str) -> dict[str, list[int]]:
 
 @dataclass(frozen=True)
 class Preset:
-    """Every number of the protocol. Defaults are the paper's (Sec. III-C, IV-D, SPEC section 3).
+    """Every number of the protocol. Defaults are the paper's (Sec. III-C, IV-D).
 
     The model's numbers live in its own configs under their own names (`act` is an act.ACTConfig, `afm` an
     afm.AFMConfig, both with the paper's defaults); `act.cameras` and `afm.route` are filled per task and arm.
@@ -117,9 +117,9 @@ PRESETS: dict[str, Preset] = {
     # 2-core laptop: same protocol; smaller frames and width, smaller step
     # budgets (measured in the README's cost table), and the baseline recipe
     # chosen on development episodes of Put Shelf and Insert Hole
-    # (reports/cpu/ablation/): batch 32 x 1800 steps, ACT's frozen batch norm
+    # (reports/recipe/ablation/): batch 32 x 1800 steps, ACT's frozen batch norm
     # and seven decoder layers kept (GroupNorm and one decoder layer each won
-    # on Put Shelf and lost on Insert Hole; 0.98 s/step by --bench).
+    # on Put Shelf and lost on Insert Hole).
     "cpu": dataclasses.replace(
         PAPER, name="cpu", image_size=sim_tasks.PRESET_SIZES["cpu"][0], tactile_size=sim_tasks.PRESET_SIZES["cpu"][1],
         act=act.ACTConfig(hidden_dim=128, dim_feedforward=512),
@@ -143,25 +143,21 @@ PRESETS: dict[str, Preset] = {
 }
 
 
-WHY = {  # printed beside each deviation when a run starts
+WHY = {  # printed beside each deviation when a run starts; the measurements behind them: reports/recipe/
     "image_size": "rendering and ResNet cost on CPU",
     "tactile_size": "rendering and ResNet cost on CPU",
     "act.hidden_dim": "transformer cost on CPU (encoder layers, heads, chunk kept)",
     "act.dim_feedforward": "transformer cost on CPU",
     "act.dec_layers": "the public ACT code reads the first decoder layer's output, so its baseline computes one; "
-                      "far cheaper on CPU, but not the cpu preset (dev: Put Shelf 9/30 vs 6/30, Insert Hole 0/20 "
-                      "vs 11/20, Lift Can 12/20 vs 3/20)",
+                      "cheaper on CPU, not the cpu preset (lost on development episodes: reports/recipe/ablation/)",
     "act.backbone_norm": "from random weights frozen batch norm normalises nothing; GroupNorm does (Diffusion "
-                         "Policy), but not the cpu preset (dev: Put Shelf 11/30 vs 6/30, Insert Hole 3/20 vs 11/20, "
-                         "Lift Can 4/20 vs 3/20)",
-    "act.camera_stride": "64x64 images give ResNet-18 a 2x2 grid, four tokens to place a 3 cm object; stride 16 "
-                         "(layer4 unstrided) gives 4x4, 3% slower, but not the cpu preset (dev: Put Shelf 9/30 vs "
-                         "6/30, Insert Hole 1/20 vs 11/20, Lift Can 4/20 vs 3/20)",
+                         "Policy), not the cpu preset (reports/recipe/ablation/)",
+    "act.camera_stride": "64x64 images give ResNet-18 a 2x2 grid; stride 16 (layer4 unstrided) gives 4x4, "
+                         "not the cpu preset (reports/recipe/ablation/)",
     "train_future_encoders": "their backward dominates AFM cost; frozen copies are encoded once per frame (the "
                              "two-camera tasks' fusion MLP still trains where a future is read)",
-    "act_steps": "CPU budget: 1800 x 32 = 57.6k samples (the paper's 256k): 33 min a task with one camera, 42 with two",
-    "act_batch": "CPU budget: 32 trains more samples per second than 8 (dev: Put Shelf 10/30 vs 6/30, Insert "
-                 "Hole 12/20 vs 11/20, Lift Can 15/20 vs 3/20)",
+    "act_steps": "CPU budget: 1800 x 32 samples (the paper's 4000 x 64)",
+    "act_batch": "CPU budget: chosen on development episodes (reports/recipe/ablation/)",
     "act_lr": "backbones start random here (no pretrained weights offline) and train fewer steps",
     "afm_steps": "CPU budget",
     "micro_batch": "memory only: the effective batch is unchanged",
@@ -230,7 +226,7 @@ def load_demos(data_dir: str, task: str, episodes, preset: Preset) -> tuple[list
     """Load the given episodes' verified demos; returns (demos, their `demos_digest`).
 
     The data's recorded SimConfig must match the preset's image sizes: demos,
-    training and evaluation read one task configuration (SPEC section 9).
+    training and evaluation read one task configuration.
     """
     manifest = storage.load_manifest(data_dir, task)
     mpath = storage.manifest_path(data_dir, task)
@@ -614,35 +610,6 @@ def build_policy(st: Stage, task: str, preset: Preset, run: Run, demos_sha: str,
     return model, {k: np.asarray(v, np.float32) for k, v in base["norm"].items()}
 
 
-def conv_weights_in_run_layout(model: act.ACTPolicy, optimizer: torch.optim.Optimizer, preset: Preset) -> None:
-    """Store each baseline convolution weight (and its AdamW moments) in the memory layout torch runs that
-    convolution in, so that it is not copied into that layout at every forward and backward call.
-
-    act.image_tensor permutes HWC frames to CHW without a copy, so the ResNet-18s run channels-last, and torch
-    copied every contiguous weight into that order per call and each weight gradient back; except where a
-    convolution's input is 1x1 (the tactile layer4 at 32x32: such a tensor is both layouts), which torch runs
-    contiguous. One probe forward at the preset's image sizes finds those. 3-6 % of a Lift Can step on an AVX2
-    machine, the same bits (reports/cpu/speed.md). Moments follow their weight because fused AdamW steps a
-    channels-last weight with contiguous moments wrongly, silently (a resume.pt written before this change
-    holds contiguous ones). The AFM family trains no convolution (its ResNet-18s are frozen and cached); on
-    a GPU, where this was not measured, the weights stay contiguous."""
-    area: dict[torch.nn.Conv2d, int] = {}
-    hooks = [m.register_forward_pre_hook(lambda m, x: area.__setitem__(m, x[0].shape[-2] * x[0].shape[-1]))
-             for m in model.modules() if isinstance(m, torch.nn.Conv2d)]
-    with torch.no_grad():
-        for encoders, (h, w) in ((model.current_cams, preset.image_size), (model.current_tacs, preset.tactile_size)):
-            for enc in encoders.values():
-                enc(torch.zeros(1, 3, h, w).contiguous(memory_format=torch.channels_last))
-    for hook in hooks:
-        hook.remove()
-    for conv in (c for c, a in area.items() if a > 1):
-        weight, state = conv.weight, optimizer.state.get(conv.weight, {})
-        weight.data = weight.data.contiguous(memory_format=torch.channels_last)
-        for key, v in state.items():
-            if torch.is_tensor(v) and v.shape == weight.shape:
-                state[key] = v.contiguous(memory_format=torch.channels_last)
-
-
 def restore(run: Run, st: Stage, task: str, preset: Preset, model: act.ACTPolicy, optimizer, scheduler,
             log) -> int:
     """With --resume, load resume.pt (model, optimizer, schedule) and return its step; else 0."""
@@ -699,6 +666,40 @@ def train(arm: str, task: str, preset: Preset, data_dir: str, runs: str, seed: i
     return run.final
 
 
+@dataclass
+class Feed:
+    """What the loop reads at every step, prepared once: the stage's batch layout over the processes, the
+    oracle's sampler (AFM, IFM) and the frozen encoders' outputs cached per demo frame (exact: frozen weights)."""
+    micro: int                                   # samples per forward pass
+    accum: int                                   # forward passes per optimizer step in this process
+    ocfg: oracle.OracleConfig | None             # Eq. 1's sampler; None where no future is read
+    encoded: list[dict] | None                   # frozen future ResNet-18 features (`encode_demos`)
+    current: tuple | None                        # frozen current-encoder tokens (`encode_current_demos`)
+
+
+def prepare_feed(st: Stage, model: act.ACTPolicy, demos: list[Demo], dd: Dist) -> Feed:
+    micro, accum = batch_layout(st, dd.world)
+    return Feed(micro, accum,
+                oracle.OracleConfig(n_future=model.afm_cfg.n_future) if st.reads_future else None,
+                encode_demos(model, demos) if st.reads_future and st.frozen_future_encoders else None,
+                encode_current_demos(model, demos) if st.from_baseline else None)
+
+
+def step_batches(st: Stage, model: act.ACTPolicy, demos: list[Demo], norm: dict, feed: Feed, seed: int,
+                 step: int, dd: Dist) -> Iterator[dict]:
+    """This process's micro-batches of optimizer step `step`: the step's (demo, frame) samples and camera
+    shifts are keyed by (seed, step) alone and each process takes its slice, so a resumed run and a DDP run
+    see exactly the samples of an uninterrupted single-process run."""
+    items = step_items(demos, seed, step, feed.micro * feed.accum * dd.world)
+    first = dd.rank * feed.micro * feed.accum
+    corners = shift_offsets(seed, step, len(items), model.cfg.cameras, st.augment_shift) if st.augment_shift else {}
+    for k in range(feed.accum):
+        part = slice(first + k * feed.micro, first + (k + 1) * feed.micro)
+        shift = ({n: c[part] for n, c in corners.items()}, st.augment_shift) if st.augment_shift else None
+        yield to_device(make_batch(demos, items[part], model.cfg.streams, norm, model.cfg.chunk_size, feed.ocfg,
+                                   feed.encoded, feed.current, shift), dd.device)
+
+
 def fit(st: Stage, preset: Preset, model: act.ACTPolicy, optimizer, scheduler, demos: list[Demo], norm: dict,
         seed: int, start: int, dd: Dist, run: Run, meta, log, task: str) -> None:
     """Optimizer steps `start`..st.steps: samples keyed by (seed, step), diagnostics every diag_every steps,
@@ -709,38 +710,30 @@ def fit(st: Stage, preset: Preset, model: act.ACTPolicy, optimizer, scheduler, d
         # no gradient
         net = torch.nn.parallel.DistributedDataParallel(
             model, find_unused_parameters=st.from_baseline and not st.reads_future)
-    micro, accum = batch_layout(st, dd.world)
-    ocfg = oracle.OracleConfig(n_future=model.afm_cfg.n_future) if st.reads_future else None
-    streams = model.cfg.streams
-    encoded = encode_demos(model, demos) if st.reads_future and st.frozen_future_encoders else None
-    current = encode_current_demos(model, demos) if st.from_baseline else None
+    feed = prepare_feed(st, model, demos, dd)
     if dd.main:
         trim_log(run.log, start)
     model.train()
     t0 = time.time()
     for step in range(start, st.steps):
-        torch.manual_seed(int(np.random.SeedSequence([seed, step, dd.rank]).generate_state(1)[0]))  # dropout/CVAE noise keyed by step: exact resume
-        items = step_items(demos, seed, step, micro * accum * dd.world)
-        mine = slice(dd.rank * micro * accum, (dd.rank + 1) * micro * accum)
-        corners = shift_offsets(seed, step, len(items), model.cfg.cameras, st.augment_shift) if st.augment_shift else {}
+        # noise: dropout and CVAE samples keyed by (seed, step, rank), so a resumed run continues exactly
+        torch.manual_seed(int(np.random.SeedSequence([seed, step, dd.rank]).generate_state(1)[0]))
+        # forward / backward over this process's micro-batches (gradient accumulation; DDP syncs on the last)
         optimizer.zero_grad(set_to_none=True)
         total = 0.0
-        for k in range(accum):
-            part = slice(mine.start + k * micro, mine.start + (k + 1) * micro)
-            shift = ({n: c[part] for n, c in corners.items()}, st.augment_shift) if st.augment_shift else None
-            batch = to_device(make_batch(demos, items[part], streams, norm,
-                                         model.cfg.chunk_size, ocfg, encoded, current, shift), dd.device)
-            sync = k == accum - 1
-            with (net.no_sync() if dd.world > 1 and not sync else contextlib.nullcontext()):
+        for k, batch in enumerate(step_batches(st, model, demos, norm, feed, seed, step, dd)):
+            with (net.no_sync() if dd.world > 1 and k < feed.accum - 1 else contextlib.nullcontext()):
                 out = net(batch["qpos"], batch["images"], batch["actions"], batch["is_pad"], batch.get("future"),
                           batch.get("future_features"), current=batch.get("current"))
                 losses = model.loss(out, batch["actions"], batch["is_pad"])
-                (losses["loss"] / accum).backward()
-            total += losses["loss"].item() / accum
-        lrs = {g["name"]: g["lr"] for g in optimizer.param_groups}     # the lr this step used
+                (losses["loss"] / feed.accum).backward()
+            total += losses["loss"].item() / feed.accum
+        # clip and step (the lr logged is the one this step used)
+        lrs = {g["name"]: g["lr"] for g in optimizer.param_groups}
         done = step + 1
         logged = dd.main and (done % preset.diag_every == 0 or done == st.steps or done == start + 1)
         grad_norm = optimizer_step(optimizer, scheduler, st.clip, measure=logged)
+        # log: loss, grad norm, lr, s/step and the model's diagnostics (gates, attention, content share)
         if logged:
             record = {"step": done, "loss": total, "grad_norm": grad_norm,
                       "lr": lrs,
@@ -748,6 +741,7 @@ def fit(st: Stage, preset: Preset, model: act.ACTPolicy, optimizer, scheduler, d
             append_jsonl(run.log, record)
             log(f"[{st.arm} {task}] step {done}/{st.steps} loss {total:.4f} grad {grad_norm:.3f} "
                 f"{record['sec_per_step']:.2f}s/step")
+        # checkpoint: model, optimizer and schedule, so --resume continues this run exactly
         if dd.main and (done % preset.ckpt_every == 0 or done == st.steps):
             save_checkpoint(meta(step=done) | {"model": model.state_dict(), "optimizer": optimizer.state_dict(),
                                                "scheduler": scheduler.state_dict()}, run.resume)
@@ -807,37 +801,6 @@ def ensure_demos(task: str, preset: Preset, data_dir: str, episodes, workers: in
 
 
 BENCH_WARMUP = 3   # first steps of a benchmark excluded (allocator, oneDNN primitive creation)
-
-
-def machine() -> str:
-    """The CPU a benchmark ran on, printed with its figures: s/step is a property of the machine as much as
-    of the code (two 2-core machines of this project differ 1.9-2.6x on the same command, reports/cpu/speed.md)."""
-    try:
-        with open("/proc/cpuinfo") as f:
-            model = next((ln.split(":", 1)[1].strip() for ln in f if ln.startswith("model name")), "")
-    except OSError:
-        model = ""
-    return (f"{model or platform.processor() or platform.machine()} ({os.cpu_count()} cores, "
-            f"torch {torch.backends.cpu.get_cpu_capability()} kernels)")
-
-
-M_TRIM_THRESHOLD, M_MMAP_THRESHOLD = -1, -3    # glibc's mallopt parameters (<malloc.h>)
-
-
-def keep_freed_memory() -> bool:
-    """Let glibc keep the memory a training step frees, for the next step to reuse.
-
-    By default glibc serves large blocks (above a threshold it raises to at most 32 MiB as it goes) with
-    fresh mmap pages and trims the heap's free top back to the kernel, so every step's activations and
-    gradients are faulted in and zeroed by the kernel again: about 3.0M page faults and 12 s of kernel
-    time in a 25-step Lift Can bench at the cpu preset, 0.9M and 4.5 s with this (reports/cpu/speed.md).
-    A fixed 32 MiB threshold and no trimming (the heap stays at its peak, about what a step holds anyway).
-    Exact: only where memory comes from changes, no value computed in it. Returns False off glibc."""
-    try:
-        libc = ctypes.CDLL("libc.so.6")
-    except OSError:
-        return False
-    return bool(libc.mallopt(M_MMAP_THRESHOLD, 32 << 20)) and bool(libc.mallopt(M_TRIM_THRESHOLD, 2**31 - 1))
 
 
 def bench(preset: Preset, task: str, arms: tuple[str, ...], steps: int, log=print) -> dict[str, dict]:

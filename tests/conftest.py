@@ -1,4 +1,4 @@
-"""Shared test helpers: small demo folders in the CONTRACT.md layout, written for real with h5py."""
+"""Shared test helpers: small demo folders in the storage.py layout, written for real with h5py."""
 from __future__ import annotations
 
 import hashlib

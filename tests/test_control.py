@@ -14,11 +14,12 @@ import torch
 import act
 import afm
 import evaluate as ev
+import report
 import sim_tasks as st
 import storage
 import tactile
 import train
-from evaluate import RolloutResult, append_result, results_path, tally
+from report import RolloutResult, append_result, results_path, tally
 
 CONTROL = "put_shelf_choice"
 SIM = st.SimConfig(image_size=(32, 32), tactile=(32, 32))
@@ -261,12 +262,12 @@ def test_pairs_table_has_oracle_and_ifm_against_zero_train_and_touch_rows(tmp_pa
     write(tmp_path, "put_shelf", "zero-train", [False, False, True, False])
     write(tmp_path, "put_shelf", "act", [True, False, False, False])
     write(tmp_path, "put_shelf", "act@touch-blind", [False, False, False, False])
-    rows = dict(ev.pairs_table(tally(str(tmp_path)), str(tmp_path)).rows)
+    rows = dict(report.pairs_table(tally(str(tmp_path)), str(tmp_path)).rows)
     assert [c for c, _ in rows["AFM Oracle vs AFM Zero-Train"]] == ["+50.0 pts (3:1, p 0.62)"] * 2
     assert [c for c, _ in rows["IFM vs AFM Zero-Train"]] == ["+0.0 pts (1:1, p 1)"] * 2
     assert [c for c, _ in rows["UniVTAC-ACT* (touch-blind) vs UniVTAC-ACT*"]] == ["-25.0 pts (0:1, p 1)"] * 2
     assert "ACT vision-only vs UniVTAC-ACT*" not in rows                  # no vision-only rollouts yet
-    touch = ev.touch_table(tally(str(tmp_path)), str(tmp_path))
+    touch = report.touch_table(tally(str(tmp_path)), str(tmp_path))
     assert [label for label, _ in touch.rows] == ["UniVTAC-ACT*", "UniVTAC-ACT* (touch-blind)", "AFM Zero-Train",
                                                   "IFM", "AFM Oracle"]
 
@@ -277,8 +278,8 @@ def test_seed_tables_count_per_seed_and_pool_discordant_episodes(tmp_path):
     write(tmp_path, CONTROL, "act", [False, False, False, True])
     write(tmp_path / "seed1", CONTROL, "oracle", [True, False, True, False])
     write(tmp_path / "seed1", CONTROL, "ifm", [False, False, False, False])
-    assert ev.table_tasks(str(tmp_path)) == [CONTROL]
-    counts, pairs = ev.seed_tables(str(tmp_path), [CONTROL])
+    assert report.table_tasks(str(tmp_path)) == [CONTROL]
+    counts, pairs = report.seed_tables(str(tmp_path), [CONTROL])
     assert counts.header == ["Task: condition", "seed 0", "seed 1", "All seeds"]
     cells = dict(counts.rows)
     assert [c for c, _ in cells["Put Shelf Choice (control): AFM Oracle"]][:2] == ["2/4", "2/4"]
@@ -288,12 +289,12 @@ def test_seed_tables_count_per_seed_and_pool_discordant_episodes(tmp_path):
         "+25.0 pts (1:0, p 1)", "+50.0 pts (2:0, p 0.5)", "+37.5 pts (3:0, p 0.25)"]
     assert [c for c, _ in rows["Put Shelf Choice (control): AFM Oracle vs UniVTAC-ACT*"]] == [   # seed 0's baseline
         "+25.0 pts (2:1, p 1)", "+25.0 pts (2:1, p 1)", "+25.0 pts (4:2, p 0.69)"]
-    written = ev.write_tables(str(tmp_path))
+    written = report.write_tables(str(tmp_path))
     assert os.path.join(str(tmp_path), "seeds.md") in written
 
 
 def test_placement_table_counts_goal_other_and_none(tmp_path):
     places = [0, 0, None, 1]                                            # goals 0, 1, 0, 1
     write(tmp_path, CONTROL, "act", [True, False, False, True], outcome=lambda i: {"goal": i % 2, "placed": places[i]})
-    table = ev.placement_table(tally(str(tmp_path), [CONTROL]), str(tmp_path))
+    table = report.placement_table(tally(str(tmp_path), [CONTROL]), str(tmp_path))
     assert [c for c, _ in table.rows[0][1]] == ["2/4", "1/4", "1/4", "2/3 in compartment 0"]

@@ -19,10 +19,12 @@ from PIL import Image, ImageSequence
 import act
 import evaluate as ev
 import oracle
+import report
 import sim_tasks
 import storage
 import train
-from evaluate import CONDITIONS, EvalConfig
+from evaluate import EvalConfig
+from report import CONDITIONS
 
 TASK = "lift_bottle"
 SMOKE = train.PRESETS["smoke"]
@@ -78,7 +80,7 @@ def test_smoke_end_to_end_then_rerun_skips(bench, tmp_path):
     seed = storage.load_manifest(data, TASK)["episodes"]["50"]["seed"]
     assert mapping["episodes"] == {"50": seed} and mapping["sha256"] == ev.rows_digest({50: seed})
     for condition in CONDITIONS:
-        lines = [json.loads(ln) for ln in open(ev.results_path(results, TASK, condition))]
+        lines = [json.loads(ln) for ln in open(report.results_path(results, TASK, condition))]
         assert len(lines) == 1
         line = lines[0]
         ckpt = ev.checkpoint_path(runs, "smoke", TASK, condition)
@@ -102,20 +104,20 @@ def test_smoke_end_to_end_then_rerun_skips(bench, tmp_path):
     assert ev.evaluate([TASK], list(CONDITIONS), EVAL, config(bench, results, max_calls=MAX_CALLS),
                        log=logs.append) == []
     assert any("0 rollouts to run, 5 already" in line for line in logs)
-    assert all(len(open(ev.results_path(results, TASK, c)).readlines()) == 1 for c in CONDITIONS)
+    assert all(len(open(report.results_path(results, TASK, c)).readlines()) == 1 for c in CONDITIONS)
 
 
 def test_finished_episode_from_another_checkpoint_or_horizon_refused(bench, tmp_path):
     results = str(tmp_path / "results")
     ev.check_mapping(results, bench[1], TASK, EVAL, "smoke")
-    record = ev.RolloutResult(episode=50, seed=50, success=False, steps=5, seconds=1.0, checkpoint="0123456789ab",
+    record = report.RolloutResult(episode=50, seed=50, success=False, steps=5, seconds=1.0, checkpoint="0123456789ab",
                               predicate_version="1", condition="act", mapping="x" * 12, horizon=MAX_CALLS)
-    ev.append_result(ev.results_path(results, TASK, "act"), record)
+    report.append_result(report.results_path(results, TASK, "act"), record)
     with pytest.raises(ValueError, match=r"act\.jsonl: episode 50 ran with checkpoint '0123456789ab'"):
         ev.plan_task(TASK, ["act"], EVAL, config(bench, results, max_calls=MAX_CALLS))
     sha = storage.file_sha256(ev.checkpoint_path(bench[2], "smoke", TASK, "act"))[:12]
-    os.remove(ev.results_path(results, TASK, "act"))
-    ev.append_result(ev.results_path(results, TASK, "act"), ev.RolloutResult(**{**record.__dict__, "checkpoint": sha}))
+    os.remove(report.results_path(results, TASK, "act"))
+    report.append_result(report.results_path(results, TASK, "act"), report.RolloutResult(**{**record.__dict__, "checkpoint": sha}))
     with pytest.raises(ValueError, match=f"ran with horizon 5, this evaluation uses {sim_tasks.get_task(TASK).horizon}"):
         ev.plan_task(TASK, ["act"], EVAL, config(bench, results))
     jobs = ev.plan_task(TASK, ["act", "oracle"], EVAL, config(bench, results, max_calls=MAX_CALLS))
@@ -204,11 +206,11 @@ def test_batched_rollouts_equal_single_rollouts_bitwise(bench, condition):
     _, data, _ = bench
     policy, stats = load_policy(bench, condition)
     with torch.no_grad():
-        if condition in ev.ORACLE_CONDITIONS:
+        if condition in report.ORACLE_CONDITIONS:
             policy.future.slot_gate.fill_(1.0)                 # the future reaches the actions
     seed = storage.load_manifest(data, TASK)["episodes"]["50"]["seed"]
     refs = ([ev.EncodedReference.encode(policy, reference(bench, policy)[0])] * 3
-            if condition in ev.ORACLE_CONDITIONS else [None] * 3)
+            if condition in report.ORACLE_CONDITIONS else [None] * 3)
     seeds, horizons = [seed, seed + 1, seed + 2], [4, 2, 4]
     with sim_tasks.make_env(TASK, SIM) as env:
         single = [ev.rollout(env, policy, stats, condition, s, h, r) for s, h, r in zip(seeds, horizons, refs)]
@@ -273,7 +275,7 @@ def test_every_provider_runs_end_to_end_and_records_what_it_gave(bench, tmp_path
     mine = str(tmp_path / "data")
     shutil.copytree(data, mine)
     sim_tasks.record(TASK, [51], mine, SIM, workers=1)                # the donor of episode 50 (derangement of 50-99)
-    conditions = ev.with_providers(["act", "ifm", "oracle"], ",".join(ev.PROVIDERS))
+    conditions = ev.with_providers(["act", "ifm", "oracle"], ",".join(report.PROVIDERS))
     assert conditions[:3] == ["act", "ifm", "ifm@visual-mismatch"] and len(conditions) == 11
     cfg = EvalConfig(preset="smoke", data=mine, runs=runs, results=str(tmp_path / "results"), workers=1,
                      max_calls=MAX_CALLS)
@@ -290,7 +292,7 @@ def test_every_provider_runs_end_to_end_and_records_what_it_gave(bench, tmp_path
     assert mapping["providers"]["tactile-shift"]["50"] == {"provider": "tactile-shift", "shift": 5}
     assert "AFM (retrieval)" in open(os.path.join(cfg.results, "table3.md")).read()
     assert "AFM (tactile-shift) vs AFM Oracle" in open(os.path.join(cfg.results, "pairs.md")).read()
-    assert Image.open(os.path.join(cfg.results, "fig_providers.png")).size == ev.TableConfig().figure_size
+    assert Image.open(os.path.join(cfg.results, "fig_providers.png")).size == report.TableConfig().figure_size
     with pytest.raises(ValueError, match="another --tactile-shift"):
         ev.evaluate([TASK], ["oracle@tactile-shift"], EVAL, dataclasses.replace(cfg, tactile_shift=3),
                     log=lambda *_: None)
@@ -361,7 +363,7 @@ def test_cli_refuses_a_wrong_arm_checkpoint_in_one_line(bench, tmp_path, capsys)
                     "--data", data, "--runs", wrong, "--results", str(tmp_path / "results")])
     err = capsys.readouterr().err
     assert code == 2 and "checkpoint is for arm 'afm', not 'ifm'" in err and err.count("\n") == 1
-    assert not os.path.exists(ev.results_path(str(tmp_path / "results"), TASK, "act"))   # refused before any rollout
+    assert not os.path.exists(report.results_path(str(tmp_path / "results"), TASK, "act"))   # refused before any rollout
     assert ev.main(["--task", TASK, "--conditions", "act,orcale", "--preset", "smoke", "--data", data]) == 2
     assert "--conditions act,orcale" in capsys.readouterr().err
 

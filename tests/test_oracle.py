@@ -1,6 +1,6 @@
 """oracle.py: Eq. 1 sampling, Eq. 2 rollout index, demo pairing and the images-only guarantee.
 
-Every test writes its own small demo HDF5 files (CONTRACT.md layout) in tmp_path.
+Every test writes its own small demo HDF5 files (the storage.py layout) in tmp_path.
 """
 from __future__ import annotations
 
@@ -29,7 +29,7 @@ def frame_value(stream: int, t: int) -> int:
 
 def write_demo(folder, episode: int, seed: int, T: int, cameras=("cam_high",), privileged=True,
                attrs_override=None, skip_stream=None) -> str:
-    """One demo file in the CONTRACT.md layout; privileged=False leaves out action/qpos/action_calls."""
+    """One demo file in the storage.py layout; privileged=False leaves out action/qpos/action_calls."""
     os.makedirs(folder, exist_ok=True)
     path = os.path.join(folder, f"episode_{episode}.hdf5")
     with h5py.File(path, "w") as f:

@@ -1,4 +1,4 @@
-"""evaluate.py, tables half: results files, Table 1 / Table 2 formatting rules, Fig. 3 PNG, the CLI."""
+"""report.py: results files, Table 1 / Table 2 formatting rules, Fig. 3 PNG, the CLI."""
 from __future__ import annotations
 
 import json
@@ -9,8 +9,9 @@ import pytest
 from PIL import Image
 
 import evaluate as ev
-from evaluate import (RolloutResult, TableConfig, append_result, cell_text, percent, rank_marks, read_results,
-                      results_path, table1, table2, tally, to_latex, to_markdown, write_tables)
+import report
+from report import (RolloutResult, TableConfig, append_result, cell_text, percent, rank_marks, read_results,
+                    results_path, table1, table2, tally, to_latex, to_markdown, write_tables)
 
 
 def write_results(root, task: str, condition: str, successes: list[bool], first_episode=50, predicate="v1",
@@ -173,7 +174,7 @@ def test_table1_missing_cell_and_partial_counts(tmp_path):
     table = table1(tally(str(tmp_path)), str(tmp_path))
     cells = table.rows[0][1]
     assert cells[0] == ("1/3, 33.3% [6–79%]", "second") and cells[4] == ("2/3, 66.7% [21–94%]", "best")
-    assert cells[1] == (ev.MISSING, "") and cells[2] == (ev.MISSING, "")
+    assert cells[1] == (report.MISSING, "") and cells[2] == (report.MISSING, "")
 
 
 def test_averages_compare_only_the_tasks_every_condition_ran(tmp_path):
@@ -194,12 +195,12 @@ def test_averages_compare_only_the_tasks_every_condition_ran(tmp_path):
     assert shared[0] == ("0/4, 0.0% [0–49%]", "") and shared[4] == ("3/4, 75.0% [30–95%]", "best")
     assert "pools only the 1 task every one of them ran (Lift Can)" in table.caption
     assert "Lift Can" not in table2(t, str(tmp_path)).caption          # the family ran the same task: no note
-    t3 = ev.table3(t, str(tmp_path))
+    t3 = report.table3(t, str(tmp_path))
     average = {label: cells[-1][0] for label, cells in t3.rows}
     assert average["IFM (oracle)"] == "2/4, 50.0% [15–85%]"
     assert average["IFM (retrieval)"] == "4/4, 100.0% [51–100%]"                  # not 6/8 over both tasks
     assert "The Average column pools only the 1 task" in t3.caption
-    for chart in (ev.family_chart, ev.provider_chart):
+    for chart in (report.family_chart, report.provider_chart):
         alone = chart(t, str(tmp_path))
         os.remove(results_path(str(tmp_path), "put_shelf", "act"))
         os.remove(results_path(str(tmp_path), "put_shelf", "ifm@retrieval"))
@@ -241,7 +242,7 @@ def test_outputs_written_with_footer_and_figure_size(tmp_path):
 
 def test_figure_without_baseline_has_no_dashed_line(tmp_path):
     write_results(tmp_path, "put_shelf", "oracle", k_of_n(2, 4))
-    img = ev.family_chart(tally(str(tmp_path)), str(tmp_path))
+    img = report.family_chart(tally(str(tmp_path)), str(tmp_path))
     assert img.size == TableConfig().figure_size
     assert (200, 30, 30) not in set(img.convert("RGB").getdata())
 
@@ -266,19 +267,19 @@ def test_cli_tables_only(tmp_path, capsys):
 
 def test_wilson_interval_matches_hand_worked_values():
     # 21/50: p = .42, z^2/n = .076829; centre .425712, half-width .131962 (worked by hand)
-    lo, hi = ev.wilson(21, 50)
+    lo, hi = report.wilson(21, 50)
     assert lo == pytest.approx(0.29375, abs=1e-4) and hi == pytest.approx(0.55767, abs=1e-4)
     # 0/50: [0, (z^2/n) / (1 + z^2/n)] = [0, .071348]; 50/50 mirrors it
-    assert ev.wilson(0, 50) == pytest.approx((0.0, 0.071348), abs=1e-5)
-    assert ev.wilson(50, 50) == pytest.approx((1 - 0.071348, 1.0), abs=1e-5)
-    assert ev.interval_text(1, 4) == "[5–70%]"          # (.04559, .69936)
+    assert report.wilson(0, 50) == pytest.approx((0.0, 0.071348), abs=1e-5)
+    assert report.wilson(50, 50) == pytest.approx((1 - 0.071348, 1.0), abs=1e-5)
+    assert report.interval_text(1, 4) == "[5–70%]"          # (.04559, .69936)
 
 
 def test_exact_mcnemar_matches_hand_worked_values():
     # 8 vs 4 discordant: 2 * (C(12,0)+...+C(12,4)) / 2^12 = 2 * 794 / 4096
-    assert ev.mcnemar_exact(8, 4) == pytest.approx(2 * 794 / 4096) == ev.mcnemar_exact(4, 8)
-    assert ev.mcnemar_exact(6, 0) == pytest.approx(2 / 64)
-    assert ev.mcnemar_exact(0, 0) == 1.0 and ev.mcnemar_exact(3, 3) == 1.0    # capped at 1
+    assert report.mcnemar_exact(8, 4) == pytest.approx(2 * 794 / 4096) == report.mcnemar_exact(4, 8)
+    assert report.mcnemar_exact(6, 0) == pytest.approx(2 / 64)
+    assert report.mcnemar_exact(0, 0) == 1.0 and report.mcnemar_exact(3, 3) == 1.0    # capped at 1
 
 
 def test_pairs_table_per_task_and_pooled(tmp_path):
@@ -287,10 +288,10 @@ def test_pairs_table_per_task_and_pooled(tmp_path):
     write_results(tmp_path, "put_shelf", "ifm", [True, False, False, False])
     write_results(tmp_path, "lift_can", "oracle", [False, True, False, False])
     write_results(tmp_path, "lift_can", "ifm", [True, False, True, False])
-    table = ev.pairs_table(tally(str(tmp_path)), str(tmp_path))
+    table = report.pairs_table(tally(str(tmp_path)), str(tmp_path))
     assert table.header == ["A vs B", "Put Shelf", "Lift Can", "Pooled"]
     label, cells = table.rows[0]
     assert label == "AFM Oracle vs IFM"
     assert [c for c, _ in cells] == ["+50.0 pts (2:0, p 0.5)", "-25.0 pts (1:2, p 1)", "+12.5 pts (3:2, p 1)"]
-    assert all(c == ev.MISSING for c, _ in table.rows[2][1])     # Oracle vs UniVTAC-ACT*: no baseline here
-    assert ev.paired({50: True, 51: False}, {51: True, 52: True}) == ev.Paired(1, 0, 1)   # shared episodes only
+    assert all(c == report.MISSING for c, _ in table.rows[2][1])     # Oracle vs UniVTAC-ACT*: no baseline here
+    assert report.paired({50: True, 51: False}, {51: True, 52: True}) == report.Paired(1, 0, 1)   # shared episodes only

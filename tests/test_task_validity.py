@@ -1,7 +1,7 @@
 """Each task's name is its test: the shortcuts a skeptical reviewer tried fail, successes persist, demos show the release.
 
-Real pybullet physics throughout; the shortcut policies are in tests/audit.py
-(`python -m tests.audit --seeds 0-9` counts them over more seeds).
+Real pybullet physics throughout; the shortcut policies are in tools/audit.py
+(`python -m tools.audit --seeds 0-9` counts them over more seeds).
 """
 import math
 import os
@@ -17,7 +17,7 @@ import oracle
 import sim_tasks as st
 import storage
 from conftest import write_demo_folder
-from tests import audit
+from tools import audit
 
 ALL_TASKS = tuple(st.TASKS)
 RELEASE_TASKS = ("put_shelf", "lift_bottle", "lift_can")

@@ -1,6 +1,6 @@
 """No-behaviour-change check for a refactor: the smoke-size pipeline of two code trees, output by output.
 
-    python tests/same_behaviour.py OLD_TREE NEW_TREE     # e.g. a `git worktree` of the old commit, and .
+    python tools/same_behaviour.py OLD_TREE NEW_TREE     # e.g. a `git worktree` of the old commit, and .
 
 In each tree (one torch thread, so the bits do not depend on the machine's
 cores) it runs the commands a user runs: record three put_shelf demos at the
@@ -85,7 +85,7 @@ def digest(out: str) -> dict:
 
 def main(argv: list[str]) -> int:
     if len(argv) != 2 or not all(os.path.isfile(os.path.join(t, "train.py")) for t in argv):
-        print("error: usage: python tests/same_behaviour.py OLD_TREE NEW_TREE (each a checkout with train.py)",
+        print("error: usage: python tools/same_behaviour.py OLD_TREE NEW_TREE (each a checkout with train.py)",
               file=sys.stderr)
         return 2
     found = []

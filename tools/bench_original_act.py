@@ -1,6 +1,6 @@
 """Benchmark: act.py's baseline training step against the original ACT code, same config, same inputs.
 
-    python tests/bench_original_act.py ACT_REPO [--steps 12] [--batch 8] [--size 96x128]
+    python tools/bench_original_act.py ACT_REPO [--steps 12] [--batch 8] [--size 96x128]
 
 ACT_REPO is a clone of https://github.com/tonyzhaozh/act (the speed issue's reference; not a
 dependency of this project, so this is a script beside the suite, not a test). Both models get the

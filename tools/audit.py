@@ -7,9 +7,9 @@ counts them over more seeds, measures how many head-camera pixels the objects
 that decide success cover, and how many calls of each recorded demo follow
 its release (the numbers in the README and the issue notes):
 
-    python -m tests.audit --seeds 0-9                       # shortcuts and the noisy expert
-    python -m tests.audit --pixels --seeds 0-19 --size 64 64
-    python -m tests.audit --demos data                      # calls after the release in recorded demos
+    python -m tools.audit --seeds 0-9                       # shortcuts and the noisy expert
+    python -m tools.audit --pixels --seeds 0-19 --size 64 64
+    python -m tools.audit --demos data                      # calls after the release in recorded demos
 """
 from __future__ import annotations
 

@@ -2,8 +2,8 @@
 # Old against new code in the real training loop: alternating fresh processes, each training the baseline STEPS
 # steps from scratch on the same demos (data/); prints each run's last log.jsonl record (sec_per_step: the mean
 # over its steps, like the loop's own log). Checkpoints are removed after each run.
-# Usage (repository root): bash reports/cpu/scripts/old_new_loop.sh OLD_WORKTREE TASK STEPS PAIRS
-# e.g. git worktree add /tmp/oldwt 9ab3716; bash reports/cpu/scripts/old_new_loop.sh /tmp/oldwt lift_can 100 2
+# Usage (repository root): bash reports/speed/scripts/old_new_loop.sh OLD_WORKTREE TASK STEPS PAIRS
+# e.g. git worktree add /tmp/oldwt 9ab3716; bash reports/speed/scripts/old_new_loop.sh /tmp/oldwt lift_can 100 2
 set -e
 OLD=$1; TASK=$2; STEPS=$3; PAIRS=$4
 NEW=$PWD; PY=$NEW/.venv/bin/python

@@ -1,6 +1,6 @@
 """Watch a running training: is a late slowdown the process's or the machine's?
 
-    python reports/cpu/scripts/watch_train.py PID LOG.jsonl OUT.jsonl 100,1000,1700
+    python reports/speed/scripts/watch_train.py PID LOG.jsonl OUT.jsonl 100,1000,1700
 
 Every 30 s one line of machine counters (/proc/stat: user, sys, idle, steal jiffies) and the process's
 (page faults, CPU seconds, RSS, context switches). When LOG.jsonl reaches each listed step: stop the

@@ -1,6 +1,6 @@
 """Fused AdamW on a baseline resume.pt's state: how many first moments are denormal, and one optimizer step's
 time as saved against with those moments zeroed (synthetic gradients, most of them exactly zero like dead units).
-Usage (repository root): python reports/cpu/scripts/denormal_adam.py RUNS/cpu/TASK/act/resume.pt TASK"""
+Usage (repository root): python reports/speed/scripts/denormal_adam.py RUNS/cpu/TASK/act/resume.pt TASK"""
 import copy, sys, os, time
 sys.path.insert(0, os.getcwd())
 import torch, train, act

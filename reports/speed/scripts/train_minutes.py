@@ -1,8 +1,9 @@
 """Minutes of each committed baseline training, read from its log: the last record's `sec_per_step` (train.py
 logs the mean since the loop started) x its step. The machine of each folder is written in its README
-(reports/cpu/: the AVX-512 + AMX machine; repro_icelake/: Ice Lake; repro_amd/: AMD, README per row).
-Usage (repository root): python reports/cpu/scripts/train_minutes.py [LOG ...]   (default: every committed
-baseline log under reports/cpu/ outside the ablation)"""
+(reports/draws/amx/: the AVX-512 + AMX machine; draws/icelake/: Ice Lake; draws/amd/: AMD, README per row;
+recipe/gn_preset/: the AMX machine).
+Usage (repository root): python reports/speed/scripts/train_minutes.py [LOG ...]   (default: every committed
+baseline log under reports/ outside the ablation rows and the copies in reports/results/)"""
 import glob
 import json
 import sys
@@ -16,8 +17,8 @@ def minutes(path: str) -> tuple[int, float, float]:
 
 
 def main(paths: list[str]) -> None:
-    paths = paths or sorted(p for p in glob.glob("reports/cpu/**/act_train_log*.jsonl", recursive=True)
-                            if "/ablation/" not in p)
+    paths = paths or sorted(p for p in glob.glob("reports/**/act_train_log*.jsonl", recursive=True)
+                            if "/ablation/" not in p and not p.startswith("reports/results/"))
     print(f"{'log':<64}{'steps':>6}{'s/step':>8}{'min':>7}")
     for p in paths:
         step, sec, mins = minutes(p)

@@ -184,6 +184,7 @@ class Tally:
     checkpoints: set[str] = field(default_factory=set)
     placements: dict[tuple[str, str], dict[int, dict]] = field(default_factory=dict)  # -> episode -> outcome
                                                                   # (positive controls: goal, placed)
+    sources: dict[str, dict] = field(default_factory=dict)      # a consolidated folder: task -> its draw
 
     @property
     def tasks(self) -> list[str]:
@@ -215,8 +216,13 @@ class Tally:
         rollouts = sum(n for _, n in self.counts.values())
         predicates = ", ".join(sorted(set(self.predicates.values())))
         horizons = ", ".join(f"{TITLES[t]} {h}" for t, h in self.horizons.items())
+        files = f"`{results_dir}/<task>/<condition>.jsonl`"
+        if self.sources:
+            files = (f"`<folder>/<task>/<condition>.jsonl`, each task's row from the one training draw "
+                     f"`{results_dir}/{SOURCES}` names (" + "; ".join(
+                         f"{TITLES[t]}: {s['folder']}, {s['machine']}" for t, s in self.sources.items()) + ")")
         return (f"Measured by this project (pybullet), not the paper's numbers: {rollouts} rollouts from "
-                f"{len(self.files)} files `{results_dir}/<task>/<condition>.jsonl`; predicate {predicates}; "
+                f"{len(self.files)} files {files}; predicate {predicates}; "
                 f"horizon (policy calls) {horizons}; "
                 f"episode->seed mapping sha256 {self.mapping_digest()[:12]}; {len(self.checkpoints)} checkpoints; "
                 f"regenerate with `python evaluate.py --tables-only --results {results_dir}`")
@@ -225,6 +231,35 @@ class Tally:
 def tasks_text(n: int) -> str:
     """'1 task', '4 tasks'."""
     return f"{n} task" if n == 1 else f"{n} tasks"
+
+
+SOURCES = "sources.json"   # in a consolidated folder: {task: {"folder": draw folder, "machine": its CPU}}
+
+
+def read_sources(results_dir: str) -> dict[str, dict] | None:
+    """A consolidated folder's task -> draw map, in Table 1's row order; None for a folder of records."""
+    path = os.path.join(results_dir, SOURCES)
+    if not os.path.isfile(path):
+        return None
+    with open(path) as f:
+        sources = json.load(f)
+    bad = [t for t, s in sources.items() if t not in TITLES or not {"folder", "machine"} <= set(s)]
+    if bad:
+        raise ValueError(f"{path}: entries {bad} need a known task and its 'folder' and 'machine'")
+    return {t: sources[t] for t in TITLES if t in sources}
+
+
+def tally_sources(results_dir: str, sources: dict[str, dict]) -> Tally:
+    """One Tally over the tasks of several folders: each task's whole row from its own draw (`read_sources`),
+    checked by `tally` there, so that a consolidated table never mixes two draws within a row."""
+    out = Tally(sources=sources)
+    for task, source in sources.items():
+        part = tally(source["folder"], [task])
+        for name in ("counts", "outcomes", "predicates", "horizons", "mapping", "placements"):
+            getattr(out, name).update(getattr(part, name))
+        out.files += part.files
+        out.checkpoints |= part.checkpoints
+    return out
 
 
 def tally(results_dir: str, tasks: Sequence[str] = tuple(TASK_NAMES)) -> Tally:
@@ -819,7 +854,9 @@ def write_tables(results_dir: str, tasks: Sequence[str] | None = None,
     """Regenerate table1.{md,tex}, table2.{md,tex}, pairs.{md,tex} and fig3_family.png in results_dir, and
     table3.{md,tex} with fig_providers.png once a provider beyond the oracle has rollouts, touch.{md,tex} once a
     touch-blind or vision-only one has; returns their paths. tasks=None: `table_tasks`."""
-    t = tally(results_dir, table_tasks(results_dir) if tasks is None else tasks)
+    sources = read_sources(results_dir)
+    t = (tally_sources(results_dir, sources) if sources
+         else tally(results_dir, table_tasks(results_dir) if tasks is None else tasks))
     outputs = {}
     for name, table in (("table1", table1(t, results_dir, cfg)), ("table2", table2(t, results_dir, cfg)),
                         ("pairs", pairs_table(t, results_dir))):
@@ -844,7 +881,7 @@ def write_tables(results_dir: str, tasks: Sequence[str] | None = None,
         png = io.BytesIO()
         draw(t, results_dir, cfg).save(png, format="PNG")
         outputs[name] = png.getvalue()
-    for task in t.tasks:
+    for task in () if sources else t.tasks:                 # a consolidated folder's curves stay in its draws
         chart = curves_chart(os.path.join(results_dir, task), TITLES[task], cfg)
         if chart is not None:
             png = io.BytesIO()

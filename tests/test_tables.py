@@ -295,3 +295,23 @@ def test_pairs_table_per_task_and_pooled(tmp_path):
     assert [c for c, _ in cells] == ["+50.0 pts (2:0, p 0.5)", "-25.0 pts (1:2, p 1)", "+12.5 pts (3:2, p 1)"]
     assert all(c == report.MISSING for c, _ in table.rows[2][1])     # Oracle vs UniVTAC-ACT*: no baseline here
     assert report.paired({50: True, 51: False}, {51: True, 52: True}) == report.Paired(1, 0, 1)   # shared episodes only
+
+
+def test_consolidated_folder_takes_each_task_row_from_its_own_draw(tmp_path):
+    """sources.json names one folder per task; a task's rows in other folders are never read."""
+    write_results(tmp_path / "a", "put_shelf", "act", [True, True, False, False])
+    write_results(tmp_path / "a", "lift_can", "act", [True, True, True, True])         # not this task's draw
+    write_results(tmp_path / "b", "lift_can", "act", [False, True, False, False])
+    (tmp_path / "all").mkdir()
+    (tmp_path / "all" / "sources.json").write_text(json.dumps({
+        "lift_can": {"folder": str(tmp_path / "b"), "machine": "B"},
+        "put_shelf": {"folder": str(tmp_path / "a"), "machine": "A"}}))
+    t = report.tally_sources(str(tmp_path / "all"), report.read_sources(str(tmp_path / "all")))
+    assert t.tasks == ["put_shelf", "lift_can"]                                         # Table 1's row order
+    assert t.counts["put_shelf", "act"] == (2, 4) and t.counts["lift_can", "act"] == (1, 4)
+    write_tables(str(tmp_path / "all"))
+    footer = (tmp_path / "all" / "table1.md").read_text().splitlines()[-1]
+    assert "Put Shelf: " + str(tmp_path / "a") + ", A" in footer and "Lift Can: " + str(tmp_path / "b") + ", B" in footer
+    (tmp_path / "all" / "sources.json").write_text(json.dumps({"lift_cam": {"folder": "x", "machine": "y"}}))
+    with pytest.raises(ValueError, match="lift_cam"):
+        report.read_sources(str(tmp_path / "all"))

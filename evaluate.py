@@ -76,17 +76,40 @@ def rows_digest(rows: dict[int, int]) -> str:
     return hashlib.sha256(json.dumps(sorted(rows.items())).encode()).hexdigest()
 
 
-def manifest_seeds(data_dir: str, task: str, episodes: Sequence[int], preset: str) -> dict[int, int]:
-    """episode -> reset seed of the verified demos the manifest lists (Sec. IV-A: the eval oracle of
-    episode e is the demo recorded from e's own initialisation, so its seed IS the episode's reset)."""
-    manifest = storage.load_manifest(data_dir, task)
-    rows = {e: manifest["episodes"].get(str(e)) or {} for e in episodes}
-    missing = [e for e, row in rows.items() if not storage.is_verified(row)]
-    if missing:
-        raise ValueError(f"{storage.manifest_path(data_dir, task)}: no verified demo for evaluation episode(s) "
-                         f"{compact(missing)}; record them with `python sim_tasks.py --task {task} --episodes {compact(missing)} "
-                         f"--preset {preset} --out {data_dir}`")
-    return {e: int(row["seed"]) for e, row in rows.items()}
+@dataclass(frozen=True)
+class TaskData:
+    """A task's demos as one evaluation reads them, loaded once and handed on: the manifest (the episode ->
+    reset-seed mapping, the verified rows), where it lives and its sha256."""
+    task: str
+    data_dir: str
+    manifest: dict
+    sha256: str
+
+    @classmethod
+    def load(cls, data_dir: str, task: str) -> "TaskData":
+        return cls(task, data_dir, storage.load_manifest(data_dir, task),
+                   storage.file_sha256(storage.manifest_path(data_dir, task)))
+
+    def seeds(self, episodes: Sequence[int], preset: str) -> dict[int, int]:
+        """episode -> reset seed of the verified demos the manifest lists (Sec. IV-A: the eval oracle of
+        episode e is the demo recorded from e's own initialisation, so its seed IS the episode's reset)."""
+        rows = {e: self.manifest["episodes"].get(str(e)) or {} for e in episodes}
+        missing = [e for e, row in rows.items() if not storage.is_verified(row)]
+        if missing:
+            raise ValueError(f"{storage.manifest_path(self.data_dir, self.task)}: no verified demo for evaluation "
+                             f"episode(s) {compact(missing)}; record them with `python sim_tasks.py --task "
+                             f"{self.task} --episodes {compact(missing)} --preset {preset} --out {self.data_dir}`")
+        return {e: int(row["seed"]) for e, row in rows.items()}
+
+    def check_sim(self, sim: sim_tasks.SimConfig) -> None:
+        """The demos must have been recorded with the SimConfig and predicate the rollouts use: a checkpoint
+        trained on one configuration is never evaluated on another."""
+        predicate = sim_tasks.get_task(self.task).predicate_version
+        for key, want in (("sim_config", sim.to_dict()), ("predicate_version", predicate)):
+            if self.manifest.get(key) != want:
+                raise ValueError(f"{storage.manifest_path(self.data_dir, self.task)}: demos recorded with a "
+                                 f"different {key} than this evaluation uses; evaluate with the --preset they were "
+                                 "recorded for, or re-record them")
 
 
 def compact(episodes: Sequence[int]) -> str:
@@ -102,7 +125,7 @@ def compact(episodes: Sequence[int]) -> str:
     return ",".join(parts)
 
 
-def check_mapping(results_dir: str, data_dir: str, task: str, episodes: Sequence[int], preset: str) -> dict:
+def check_mapping(results_dir: str, data: TaskData, episodes: Sequence[int], preset: str) -> dict:
     """Load (or write, on first use) results/<task>/mapping.json and check it against the manifest.
 
     The mapping is the file every condition of a task evaluates from, so a
@@ -111,6 +134,7 @@ def check_mapping(results_dir: str, data_dir: str, task: str, episodes: Sequence
     selection adds episodes; rows once written never change. Returns
     {'episodes': {e: seed}, 'sha256': ...} for the selected episodes' run.
     """
+    task = data.task
     path = mapping_path(results_dir, task)
     rows: dict[int, int] = {}
     stored: dict = {}
@@ -125,7 +149,7 @@ def check_mapping(results_dir: str, data_dir: str, task: str, episodes: Sequence
         if stored.get("task") != task or stored.get("sha256") != rows_digest(rows):
             raise ValueError(f"{path}: edited (task or sha256 does not match its rows); restore it, or delete "
                              f"results/{task}/ to evaluate afresh")
-    seeds = manifest_seeds(data_dir, task, sorted(set(rows) | set(episodes)), preset)
+    seeds = data.seeds(sorted(set(rows) | set(episodes)), preset)
     changed = {e: (s, seeds[e]) for e, s in rows.items() if seeds[e] != s}
     if changed:
         e, (was, now) = next(iter(changed.items()))
@@ -135,26 +159,10 @@ def check_mapping(results_dir: str, data_dir: str, task: str, episodes: Sequence
     if set(episodes) - set(rows) or not os.path.isfile(path):
         rows.update({e: seeds[e] for e in episodes})
         mapping = {"task": task, "episodes": {str(e): s for e, s in sorted(rows.items())},
-                   "manifest_sha256": manifest_digest(data_dir, task), "sha256": rows_digest(rows),
+                   "manifest_sha256": data.sha256, "sha256": rows_digest(rows),
                    **({"providers": stored["providers"]} if "providers" in stored else {})}
         storage.atomic_write_bytes(path, (json.dumps(mapping, indent=1) + "\n").encode())
     return {"episodes": rows, "sha256": rows_digest(rows)}
-
-
-def manifest_digest(data_dir: str, task: str) -> str:
-    return storage.file_sha256(storage.manifest_path(data_dir, task))
-
-
-def check_sim(data_dir: str, task: str, sim: sim_tasks.SimConfig) -> dict:
-    """The manifest must have been recorded with the SimConfig and predicate the rollouts use: a checkpoint trained on one configuration is never evaluated on another."""
-    manifest = storage.load_manifest(data_dir, task)
-    predicate = sim_tasks.get_task(task).predicate_version
-    for key, want in (("sim_config", sim.to_dict()), ("predicate_version", predicate)):
-        if manifest.get(key) != want:
-            raise ValueError(f"{storage.manifest_path(data_dir, task)}: demos recorded with a different {key} than "
-                             "this evaluation uses; evaluate with the --preset they were recorded for, or "
-                             "re-record them")
-    return manifest
 
 
 def checkpoint_preset(preset: str, condition: str) -> str:
@@ -370,7 +378,7 @@ def reference_strip(reference: oracle.ReferenceTrajectory, cameras: Sequence[str
 
 def write_reference_strip(path: str, data_dir: str, task: str, episode: int, preset: str) -> None:
     """Fig. 2 from a verified demo of `data_dir` (the oracle's own pairing checks apply)."""
-    seed = manifest_seeds(data_dir, task, [episode], preset)[episode]
+    seed = TaskData.load(data_dir, task).seeds([episode], preset)[episode]
     cameras = tuple(sim_tasks.get_task(task).cameras)
     reference = oracle.load_reference(data_dir, task, episode, seed,
                                       oracle.OracleConfig(n_future=train.PRESETS[preset].afm.n_future), cameras)
@@ -540,8 +548,8 @@ def group_jobs(jobs: list[Job], envs: int, workers: int) -> list[tuple[Job, ...]
 # The evaluation: checks first, then rollouts, then the tables
 # ---------------------------------------------------------------------------
 
-def plan_future(condition: str, task: str, episodes: Sequence[int], train_episodes: Sequence[int], cfg: EvalConfig,
-                seeds: dict[int, int]) -> dict[int, dict | None]:
+def plan_future(condition: str, data: TaskData, episodes: Sequence[int], train_episodes: Sequence[int],
+                cfg: EvalConfig) -> dict[int, dict | None]:
     """episode -> the provider's plan for its future (None for conditions without one).
 
     Mismatched futures come from a fixed derangement (oracle.derangement) of
@@ -554,18 +562,17 @@ def plan_future(condition: str, task: str, episodes: Sequence[int], train_episod
     if base not in ORACLE_CONDITIONS:
         return {e: None for e in episodes}
     if provider == "retrieval":
-        manifest = storage.load_manifest(cfg.data, task)["episodes"]
-        library = [(e, manifest[str(e)]["seed"]) for e in train_episodes]
+        library = [(e, data.manifest["episodes"][str(e)]["seed"]) for e in train_episodes]
         return {e: {"provider": provider, "library": library} for e in episodes}
     if provider in ("oracle", "tactile-shift", TOUCH_BLIND):
         extra = {"shift": cfg.tactile_shift} if provider == "tactile-shift" else {}
         plans = {e: {"provider": provider, **extra} for e in episodes}
     else:
-        pool = next((list(s) for s in train.split_episodes(task).values() if set(episodes) <= set(s)), episodes)
+        pool = next((list(s) for s in train.split_episodes(data.task).values() if set(episodes) <= set(s)), episodes)
         donors = oracle.derangement(pool)
-        donor_seeds = manifest_seeds(cfg.data, task, sorted({donors[e] for e in episodes}), cfg.preset)
+        donor_seeds = data.seeds(sorted({donors[e] for e in episodes}), cfg.preset)
         plans = {e: {"provider": provider, "donor": donors[e], "donor_seed": donor_seeds[donors[e]]} for e in episodes}
-    record_plans(cfg.results, task, provider, plans)
+    record_plans(cfg.results, data.task, provider, plans)
     return plans
 
 
@@ -588,15 +595,15 @@ def plan_task(task: str, conditions: Sequence[str], episodes: Sequence[int], cfg
     """Every check for one task, then one job per (condition, episode); finished ones get record=False."""
     preset = train.PRESETS[cfg.preset]
     sim = train.sim_config(preset)
-    check_sim(cfg.data, task, sim)
-    mapping = check_mapping(cfg.results, cfg.data, task, episodes, cfg.preset)
-    manifest = storage.load_manifest(cfg.data, task)
+    data = TaskData.load(cfg.data, task)         # read once, handed to every check and plan below
+    data.check_sim(sim)
+    mapping = check_mapping(cfg.results, data, episodes, cfg.preset)
     horizon = min(sim_tasks.get_task(task).horizon, cfg.max_calls or sim_tasks.get_task(task).horizon)
     jobs = []
     for condition in conditions:
         path = checkpoint_path(cfg.runs, cfg.preset, task, condition, cfg.seed)
-        ckpt = check_checkpoint(path, condition, task, cfg.preset, sim, manifest, cfg.seed)
-        futures = plan_future(condition, task, episodes, ckpt["data"]["train_episodes"], cfg, mapping["episodes"])
+        ckpt = check_checkpoint(path, condition, task, cfg.preset, sim, data.manifest, cfg.seed)
+        futures = plan_future(condition, data, episodes, ckpt["data"]["train_episodes"], cfg)
         sha = file_sha12(path)
         results = results_path(cfg.results, task, condition)
         done = read_results(results) if os.path.isfile(results) else {}

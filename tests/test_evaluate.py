@@ -109,7 +109,7 @@ def test_smoke_end_to_end_then_rerun_skips(bench, tmp_path):
 
 def test_finished_episode_from_another_checkpoint_or_horizon_refused(bench, tmp_path):
     results = str(tmp_path / "results")
-    ev.check_mapping(results, bench[1], TASK, EVAL, "smoke")
+    ev.check_mapping(results, ev.TaskData.load(bench[1], TASK), EVAL, "smoke")
     record = report.RolloutResult(episode=50, seed=50, success=False, steps=5, seconds=1.0, checkpoint="0123456789ab",
                               predicate_version="1", condition="act", mapping="x" * 12, horizon=MAX_CALLS)
     report.append_result(report.results_path(results, TASK, "act"), record)
@@ -371,14 +371,14 @@ def test_cli_refuses_a_wrong_arm_checkpoint_in_one_line(bench, tmp_path, capsys)
 def test_mismatched_mapping_refused(bench, tmp_path):
     _, data, _ = bench
     results = str(tmp_path / "results")
-    first = ev.check_mapping(results, data, TASK, EVAL, "smoke")
+    first = ev.check_mapping(results, ev.TaskData.load(data, TASK), EVAL, "smoke")
     path = ev.mapping_path(results, TASK)
-    assert ev.check_mapping(results, data, TASK, EVAL, "smoke") == first      # checked, unchanged
+    assert ev.check_mapping(results, ev.TaskData.load(data, TASK), EVAL, "smoke") == first      # checked, unchanged
     stored = json.load(open(path))
     edited = {**stored, "episodes": {"50": 7}}
     open(path, "w").write(json.dumps(edited))
     with pytest.raises(ValueError, match="mapping.json: edited"):
-        ev.check_mapping(results, data, TASK, EVAL, "smoke")
+        ev.check_mapping(results, ev.TaskData.load(data, TASK), EVAL, "smoke")
     open(path, "w").write(json.dumps(stored))
     # the demos were re-recorded from another seed: the manifest no longer matches the mapping
     other = str(tmp_path / "data")
@@ -387,14 +387,14 @@ def test_mismatched_mapping_refused(bench, tmp_path):
     manifest["episodes"]["50"]["seed"] = 1_000_050
     open(storage.manifest_path(other, TASK), "w").write(json.dumps(manifest))
     with pytest.raises(ValueError, match="episode 50 was evaluated from reset seed 50 but the manifest now says 1000050"):
-        ev.check_mapping(results, other, TASK, EVAL, "smoke")
+        ev.check_mapping(results, ev.TaskData.load(other, TASK), EVAL, "smoke")
     with pytest.raises(ValueError, match=r"no verified demo for evaluation episode\(s\) 51-53; record them"):
-        ev.check_mapping(results, data, TASK, [50, 51, 52, 53], "smoke")
+        ev.check_mapping(results, ev.TaskData.load(data, TASK), [50, 51, 52, 53], "smoke")
 
 
 def test_demos_of_another_sim_config_refused(bench):
     with pytest.raises(ValueError, match="different sim_config"):
-        ev.check_sim(bench[1], TASK, train.sim_config(train.PRESETS["cpu"]))
+        ev.TaskData.load(bench[1], TASK).check_sim(train.sim_config(train.PRESETS["cpu"]))
 
 
 # ---------------------------------------------------------------------------

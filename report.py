@@ -484,15 +484,22 @@ def provider_rows() -> list[tuple[str, str]]:
             for p in PROVIDERS for base in ("oracle", "ifm")]
 
 
-def table3(t: Tally, results_dir: str, cfg: TableConfig = TableConfig()) -> Table:
-    """Table 3 (beyond the paper): every future provider x {AFM, IFM}, per task and averaged over the tasks every
-    row ran, with intervals."""
-    shared, note = t.pooled([key for key, _ in provider_rows()], "The Average column pools")
+def condition_rows(t: Tally, keys: list[tuple[str, str]], cfg: TableConfig) -> tuple[list, str]:
+    """One row per (condition key, label): its cell on every task, then its total over the tasks every row
+    ran (Tally.pooled); returns the rows and the caption's note on what was pooled."""
+    shared, note = t.pooled([key for key, _ in keys], "The Average column pools")
     rows = []
-    for key, label in provider_rows():
+    for key, label in keys:
         cells = [(cell_text(*t.counts[task, key]) if (task, key) in t.counts else MISSING, "") for task in t.tasks]
         total = t.total(key, shared)
         rows.append((label, cells + [(cell_text(*total, cfg.average_decimals) if total else MISSING, "")]))
+    return rows, note
+
+
+def table3(t: Tally, results_dir: str, cfg: TableConfig = TableConfig()) -> Table:
+    """Table 3 (beyond the paper): every future provider x {AFM, IFM}, per task and averaged over the tasks every
+    row ran, with intervals."""
+    rows, note = condition_rows(t, provider_rows(), cfg)
     caption = ("Future providers (beyond the paper) given to the AFM and the IFM checkpoints: the oracle, the oracle "
                "with one effect put back (visual or tactile future of another episode, tactile delayed), and "
                "retrieval of the nearest training demo. Wilson 95 % intervals in brackets; measured by this project "
@@ -513,13 +520,7 @@ def touch_table(t: Tally, results_dir: str, cfg: TableConfig = TableConfig()) ->
     """What touch gives the policy (beyond the paper): each condition with its tactile images and touch-blind
     (every current tactile image replaced by its sensor's no-contact image), and the vision-only baseline; rows
     that ran nowhere are left out. The Average column pools the tasks every row shown ran."""
-    shown = [(key, label) for key, label in touch_rows() if t.total(key)]
-    shared, note = t.pooled([key for key, _ in shown], "The Average column pools")
-    rows = []
-    for key, label in shown:
-        cells = [(cell_text(*t.counts[task, key]) if (task, key) in t.counts else MISSING, "") for task in t.tasks]
-        total = t.total(key, shared)
-        rows.append((label, cells + [(cell_text(*total, cfg.average_decimals) if total else MISSING, "")]))
+    rows, note = condition_rows(t, [(key, label) for key, label in touch_rows() if t.total(key)], cfg)
     caption = ("What touch gives the policy (beyond the paper): each condition as trained, touch-blind (every "
                "current tactile image replaced by its sensor's no-contact image; futures unchanged), and ACT "
                "trained without tactile streams (UniVTAC's vision-only ACT). Wilson 95 % intervals in brackets; "

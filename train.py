@@ -115,7 +115,7 @@ PAPER = Preset()
 PRESETS: dict[str, Preset] = {
     "paper": PAPER,
     # 2-core laptop: same protocol; smaller frames and width, smaller step
-    # budgets (measured in the README's cost table), and the baseline recipe
+    # budgets (their cost: reports/speed/), and the baseline recipe
     # chosen on development episodes of Put Shelf and Insert Hole
     # (reports/recipe/ablation/): batch 32 x 1800 steps, ACT's frozen batch norm
     # and seven decoder layers kept (GroupNorm and one decoder layer each won

@@ -101,8 +101,11 @@ def main(argv: list[str] | None = None) -> int:
         if goals:
             same = [(a, b) for a, b in pairs if goals[a] == goals[b]]
             other = [(a, b) for a, b in pairs if goals[a] != goals[b]]
-            ratio = spread([r[m] for r in rows], other) / spread([r[m] for r in rows], same)
-            line = f"{line:<78}  {ratio.mean():.2f} (late phases {ratio[len(ratio) // 2:].mean():.2f})"
+            between, within = spread([r[m] for r in rows], other), spread([r[m] for r in rows], same)
+            ratio = np.where(within > 0, between / np.where(within > 0, within, 1), np.nan)   # nan: no spread
+            late = ratio[len(ratio) // 2:]
+            line = (f"{line:<78}  {np.nanmean(ratio):.2f} (late phases "
+                    f"{np.nanmean(late) if np.isfinite(late).any() else float('nan'):.2f})")
         print(line)
     return 0
 

@@ -800,8 +800,13 @@ def plot_panel(draw: ImageDraw.ImageDraw, box: tuple[int, int, int, int], title:
     for k, (label, line, colour, (on, off)) in enumerate(series):
         pts = [at(x, y) for x, y in line if not log_y or y > 0]
         for a, b in zip(pts, pts[1:]):
-            if off == 0 or int(a[0]) % (on + off) < on:
-                draw.line([a, b], fill=colour, width=2)
+            length = math.dist(a, b)
+            pieces = [(0.0, length)] if off == 0 else [(d, min(d + on, length)) for d in
+                                                       range(0, max(1, math.ceil(length)), on + off)]
+            for d0, d1 in pieces:                                      # dashes of `on` px every `on + off`
+                u0, u1 = d0 / max(length, 1e-9), d1 / max(length, 1e-9)
+                draw.line([(a[0] + (b[0] - a[0]) * u0, a[1] + (b[1] - a[1]) * u0),
+                           (a[0] + (b[0] - a[0]) * u1, a[1] + (b[1] - a[1]) * u1)], fill=colour, width=2)
         draw.text((right - 4, upper + 4 + 12 * k), label, fill=colour, font=small, anchor="rt")
 
 
@@ -820,9 +825,9 @@ def curves_chart(task_dir: str, title: str, cfg: TableConfig = TableConfig()) ->
               anchor="mm")
     family = [a for a in CURVE_ARMS[1:] if a in logs]
 
-    def series(arms, value, dash=(1, 0)):
-        return [(arm, [(r["step"], value(r)) for r in logs[arm] if value(r) is not None], ARM_COLOURS[arm], dash)
-                for arm in arms]
+    def series(arms, value, dash=(1, 0), suffix=""):
+        return [(arm + suffix, [(r["step"], value(r)) for r in logs[arm] if value(r) is not None], ARM_COLOURS[arm],
+                 dash) for arm in arms]
 
     panels = [("UniVTAC-ACT* loss (L1 + KL), log scale", series([a for a in ("act",) if a in logs],
                                                                   lambda r: r["loss"]), True),
@@ -831,7 +836,7 @@ def curves_chart(task_dir: str, title: str, cfg: TableConfig = TableConfig()) ->
               ("content share of the slot-attention logits (H solid, L dashed, R dotted)",
                [line for m in MODALITY_DASH for line in series(
                    [a for a in ("afm", "ifm") if a in logs], lambda r, m=m: r.get(f"content_share/{m}"),
-                   MODALITY_DASH[m])], False)]
+                   MODALITY_DASH[m], f" {m}")], False)]
     for k, (name, lines, log_y) in enumerate(panels):
         upper = 60 + 190 * k
         plot_panel(draw, (70, upper, width - 30, upper + 140), name, lines, font, small, log_y)

@@ -54,6 +54,8 @@ class AFMConfig:
     temporal_kernel: int = 5            # Eq. 4 depthwise Conv1d kernel (padding = kernel // 2 = 2)
     route: str = "afm"                  # 'afm' (Eq. 9) or 'ifm' (Eq. 10)
     future_chunk: int = 8               # frames per ResNet call in (a): memory only, same output
+    gate_init: float = 0.0              # the slot gates' initial g (each slot is multiplied by tanh g): the paper's
+                                        # 0 hides every slot at the start; a recipe trial, beyond the paper
 
     def __post_init__(self) -> None:
         self.anchors = tuple(float(c) for c in self.anchors)
@@ -254,7 +256,7 @@ class FutureMemory(nn.Module):
         self.encoders = FutureEncoders(cameras, tactile, hidden_dim, cfg.future_chunk)
         self.temporal = nn.ModuleDict({m: TemporalResidual(hidden_dim, cfg.temporal_kernel) for m in MODALITIES})
         self.reader = SlotReader(hidden_dim, n_heads, cfg.anchors, cfg.sigma, cfg.route)
-        self.slot_gate = nn.Parameter(torch.zeros(cfg.n_slots))   # zero-initialised: tanh(0) = 0 hides every slot
+        self.slot_gate = nn.Parameter(torch.full((cfg.n_slots,), cfg.gate_init))   # paper: 0, tanh(0) hides every slot
 
     def gate_parameters(self) -> list[nn.Parameter]:
         """The 12 slot gates and the three temporal g_m (their own lr, no weight decay: paper Sec. IV-D)."""

@@ -298,3 +298,13 @@ def test_placement_table_counts_goal_other_and_none(tmp_path):
     write(tmp_path, CONTROL, "act", [True, False, False, True], outcome=lambda i: {"goal": i % 2, "placed": places[i]})
     table = report.placement_table(tally(str(tmp_path), [CONTROL]), str(tmp_path))
     assert [c for c, _ in table.rows[0][1]] == ["2/4", "1/4", "1/4", "2/3 in compartment 0"]
+
+
+def test_gate_init_is_a_named_field_and_the_paper_default_hides_every_slot():
+    cams = torch.nn.ModuleDict({"cam_high": act.CameraEncoder(32)})
+    tacs = torch.nn.ModuleDict({n: act.TactileEncoder(32) for n in ("tac_left", "tac_right")})
+    paper = afm.FutureMemory(afm.AFMConfig(n_future=4), 32, 2, cams, tacs)
+    trial = afm.FutureMemory(afm.AFMConfig(n_future=4, gate_init=1.0), 32, 2, cams, tacs)
+    assert torch.equal(paper.slot_gate, torch.zeros(12)) and torch.equal(trial.slot_gate, torch.ones(12))
+    assert all(float(fm.temporal[m].gate) == 0.0 for fm in (paper, trial) for m in afm.MODALITIES)
+    assert "afm.gate_init" in train.deviations(train.override(train.PRESETS["cpu"], ["afm.gate_init=1.0"]))

@@ -306,5 +306,5 @@ def test_gate_init_is_a_named_field_and_the_paper_default_hides_every_slot():
     paper = afm.FutureMemory(afm.AFMConfig(n_future=4), 32, 2, cams, tacs)
     trial = afm.FutureMemory(afm.AFMConfig(n_future=4, gate_init=1.0), 32, 2, cams, tacs)
     assert torch.equal(paper.slot_gate, torch.zeros(12)) and torch.equal(trial.slot_gate, torch.ones(12))
-    assert all(float(fm.temporal[m].gate) == 0.0 for fm in (paper, trial) for m in afm.MODALITIES)
+    assert all(fm.temporal[m].gate.item() == 0.0 for fm in (paper, trial) for m in afm.MODALITIES)
     assert "afm.gate_init" in train.deviations(train.override(train.PRESETS["cpu"], ["afm.gate_init=1.0"]))

@@ -221,22 +221,25 @@ class SlotReader(nn.Module):
         allowed = self.readable(phase.shape[1])[None] & mask.repeat(1, M)[:, None, :]  # route (Eq. 9/10) & valid
         return content, prior, allowed
 
+    def queries_keys(self, x: Tensor) -> tuple[Tensor, Tensor]:
+        """x (B, 3N, D) = [H; L; R] -> the slots' queries (h, S, dh) and the sources' keys (B, h, 3N, dh)."""
+        B, P, _ = x.shape
+        S, h, dh = self.slots.shape[0], self.n_heads, self.head_dim
+        return (self.q(self.slots).view(S, h, dh).transpose(0, 1),
+                self.k(x).view(B, P, h, dh).transpose(1, 2))
+
     @torch.no_grad()
     def score_parts(self, sources: Tensor, phase: Tensor, mask: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         """Eq. 6's content and prior terms of `forward` again, for the diagnostics (the forward keeps none)."""
         B, M, N, D = sources.shape
-        S, h, dh = self.slots.shape[0], self.n_heads, self.head_dim
-        q = self.q(self.slots).view(S, h, dh).transpose(0, 1)                   # (h, S, dh)
-        k = self.k(sources.reshape(B, M * N, D)).view(B, M * N, h, dh).transpose(1, 2)   # (B, h, 3N, dh)
-        return self.score_terms(q, k, phase, mask, M)
+        return self.score_terms(*self.queries_keys(sources.reshape(B, M * N, D)), phase, mask, M)
 
     def forward(self, sources: Tensor, phase: Tensor, mask: Tensor) -> tuple[Tensor, Tensor]:
         """sources (B, 3, N, D) as H, L, R; phase, mask (B, N). -> slots (B, 12, D), attention (B, h, 12, 3N)."""
         B, M, N, D = sources.shape
         S, h, dh = self.slots.shape[0], self.n_heads, self.head_dim
         x = sources.reshape(B, M * N, D)                                        # (B, 3N, D) = [H; L; R]
-        q = self.q(self.slots).view(S, h, dh).transpose(0, 1)                   # (h, S, dh)
-        k = self.k(x).view(B, M * N, h, dh).transpose(1, 2)                     # (B, h, 3N, dh)
+        q, k = self.queries_keys(x)                                             # (h, S, dh), (B, h, 3N, dh)
         v = self.v(x).view(B, M * N, h, dh).transpose(1, 2)                     # (B, h, 3N, dh)
         content, prior, allowed = self.score_terms(q, k, phase, mask, M)
         score = (content + prior[:, None]).masked_fill(~allowed[:, None], float("-inf"))

@@ -854,14 +854,21 @@ class PutShelf(Task):
     def build(self, env, rng):
         xs, ys = rng.uniform(0.56, 0.62), rng.uniform(-0.12, 0.12)
         start = (rng.uniform(0.38, 0.45), rng.uniform(-0.12, 0.12))
-        pink = (0.9, 0.45, 0.6, 1)
-        bz, d, w, h = self.board_z, self.depth, self.inner_half, self.wall_h
-        board = add_box(env, (xs, ys, bz / 2), (d, w + 0.01, bz / 2), pink)
-        for side in (-1, 1):
-            add_box(env, (xs, ys + side * (w + 0.005), bz + h / 2), (d, 0.005, h / 2), pink)
-        add_box(env, (xs + d + 0.005, ys, bz + h / 2), (0.005, w + 0.01, h / 2), pink)
+        w = self.inner_half
+        board = self.add_shelf(env, xs, ys, w + 0.01, [side * (w + 0.005) for side in (-1, 1)])
         bottle = add_cylinder(env, (*start, self.height / 2), self.radius, self.height, BOTTLE_RGBA, self.mass)
-        return dict(bottle=bottle, board=board, target=np.array([xs, ys, bz + self.height / 2]))
+        return dict(bottle=bottle, board=board, target=np.array([xs, ys, self.board_z + self.height / 2]))
+
+    def add_shelf(self, env, xs: float, ys: float, half_width: float, walls: list[float]) -> int:
+        """The board (half as wide as `half_width` across y), a side wall at each y offset of `walls` and a
+        back wall; returns the board's body id."""
+        pink = (0.9, 0.45, 0.6, 1)
+        bz, d, h = self.board_z, self.depth, self.wall_h
+        board = add_box(env, (xs, ys, bz / 2), (d, half_width, bz / 2), pink)
+        for offset in walls:
+            add_box(env, (xs, ys + offset, bz + h / 2), (d, 0.005, h / 2), pink)
+        add_box(env, (xs + d + 0.005, ys, bz + h / 2), (0.005, half_width, h / 2), pink)
+        return board
 
     def predicate(self, env):
         return self.placed_at(env, env.scene["target"])
@@ -931,15 +938,12 @@ class PutShelfChoice(PutShelf):
         goal = int(rng.integers(self.n_compartments))    # drawn last: nothing above depends on it
         if self.goal is not None:
             goal = self.goal
-        pink = (0.9, 0.45, 0.6, 1)
-        bz, d, h, k = self.board_z, self.depth, self.wall_h, self.n_compartments
-        half_width = k * self.pitch / 2 + 0.005
-        board = add_box(env, (xs, ys, bz / 2), (d, half_width, bz / 2), pink)
-        for i in range(k + 1):                           # k + 1 walls, the outer two and the k - 1 dividers
-            add_box(env, (xs, ys + (i - k / 2) * self.pitch, bz + h / 2), (d, 0.005, h / 2), pink)
-        add_box(env, (xs + d + 0.005, ys, bz + h / 2), (0.005, half_width, h / 2), pink)
+        k = self.n_compartments
+        board = self.add_shelf(env, xs, ys, k * self.pitch / 2 + 0.005,         # the outer walls and k - 1 dividers
+                               [(i - k / 2) * self.pitch for i in range(k + 1)])
         bottle = add_cylinder(env, (*start, self.height / 2), self.radius, self.height, BOTTLE_RGBA, self.mass)
-        targets = [np.array([xs, ys + (i - (k - 1) / 2) * self.pitch, bz + self.height / 2]) for i in range(k)]
+        targets = [np.array([xs, ys + (i - (k - 1) / 2) * self.pitch, self.board_z + self.height / 2])
+                   for i in range(k)]
         return dict(bottle=bottle, board=board, goal=goal, targets=targets, target=targets[goal])
 
     def outcome(self, env):

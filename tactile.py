@@ -205,14 +205,18 @@ def synthesize(height: np.ndarray, slide: np.ndarray | None = None, cfg: Tactile
     return np.clip(rgb, 0, 255).astype(np.uint8)
 
 
+@functools.lru_cache(maxsize=None)
 def no_contact_image(cfg: TactileConfig, side: str) -> np.ndarray:
-    """uint8 (H, W, 3): the `side` sensor's gel with nothing pressed, the image `TactileSensor.render` gives
-    when no other body reaches the gel. Fixed per sensor and configuration (no state, no episode): what a
-    touch-blind evaluation shows the policy in place of every tactile image."""
+    """uint8 (H, W, 3), read-only: the `side` sensor's gel with nothing pressed, the image
+    `TactileSensor.render` gives when no other body reaches the gel. Fixed per sensor and configuration (no
+    state, no episode), so it is synthesised once: what a touch-blind evaluation shows the policy in place of
+    every tactile image, at every call."""
     if side not in ("left", "right"):
         raise ValueError(f"no_contact_image: side must be 'left' or 'right', got {side!r}")
     image = synthesize(np.zeros(cfg.size), None, cfg)
-    return image if side == "left" else np.ascontiguousarray(image[:, ::-1])
+    image = image if side == "left" else np.ascontiguousarray(image[:, ::-1])
+    image.flags.writeable = False
+    return image
 
 
 def _marker_mask(markers_uv: np.ndarray, cfg: TactileConfig) -> np.ndarray:

@@ -112,26 +112,25 @@ class Preset:
 
 
 PAPER = Preset()
+# 2-core laptop: same protocol; smaller frames and width, smaller step
+# budgets (their cost: reports/speed/), and the baseline recipe
+# chosen on development episodes of Put Shelf and Insert Hole
+# (reports/recipe/ablation/): batch 32 x 1800 steps, ACT's frozen batch norm
+# and seven decoder layers kept (GroupNorm and one decoder layer each won
+# on Put Shelf and lost on Insert Hole).
+CPU = dataclasses.replace(
+    PAPER, name="cpu", image_size=sim_tasks.PRESET_SIZES["cpu"][0], tactile_size=sim_tasks.PRESET_SIZES["cpu"][1],
+    act=act.ACTConfig(hidden_dim=128, dim_feedforward=512),
+    train_future_encoders=False, act_steps=1800, act_batch=32, act_lr=1e-4, afm_steps=500, micro_batch=16,
+    lr=1e-4, gate_lr=4e-3, diag_every=50, ckpt_every=100)
 PRESETS: dict[str, Preset] = {
     "paper": PAPER,
-    # 2-core laptop: same protocol; smaller frames and width, smaller step
-    # budgets (their cost: reports/speed/), and the baseline recipe
-    # chosen on development episodes of Put Shelf and Insert Hole
-    # (reports/recipe/ablation/): batch 32 x 1800 steps, ACT's frozen batch norm
-    # and seven decoder layers kept (GroupNorm and one decoder layer each won
-    # on Put Shelf and lost on Insert Hole).
-    "cpu": dataclasses.replace(
-        PAPER, name="cpu", image_size=sim_tasks.PRESET_SIZES["cpu"][0], tactile_size=sim_tasks.PRESET_SIZES["cpu"][1],
-        act=act.ACTConfig(hidden_dim=128, dim_feedforward=512),
-        train_future_encoders=False, act_steps=1800, act_batch=32, act_lr=1e-4, afm_steps=500, micro_batch=16,
-        lr=1e-4, gate_lr=4e-3, diag_every=50, ckpt_every=100),
-    # the paper's AFM-stage budget (Sec. IV-D: 2000 steps, lr 1e-5, gate lr 1e-3) at the cpu model size,
-    # from the cpu preset's baseline: the same checkpoint the cpu AFM family starts from
+    "cpu": CPU,
+    # the cpu preset with the paper's AFM-stage budget (Sec. IV-D: 2000 steps, lr 1e-5, gate lr 1e-3,
+    # checkpoints every 500), from the cpu preset's baseline: the checkpoint the cpu AFM family starts from
     "cpu_afm2000": dataclasses.replace(
-        PAPER, name="cpu_afm2000", image_size=sim_tasks.PRESET_SIZES["cpu"][0],
-        tactile_size=sim_tasks.PRESET_SIZES["cpu"][1], act=act.ACTConfig(hidden_dim=128, dim_feedforward=512),
-        train_future_encoders=False, act_steps=1800, act_batch=32, act_lr=1e-4, micro_batch=16, diag_every=50,
-        baseline_preset="cpu"),
+        CPU, name="cpu_afm2000", afm_steps=PAPER.afm_steps, lr=PAPER.lr, gate_lr=PAPER.gate_lr,
+        ckpt_every=PAPER.ckpt_every, baseline_preset="cpu"),
     # tests only: seconds per run
     "smoke": dataclasses.replace(
         PAPER, name="smoke", image_size=sim_tasks.PRESET_SIZES["smoke"][0],
@@ -603,7 +602,8 @@ def build_policy(st: Stage, task: str, preset: Preset, run: Run, demos_sha: str,
     base = load_checkpoint(run.baseline, "act", task, preset.baseline_preset or preset.name)
     if base["data"]["demos_sha256"] != demos_sha:
         raise ValueError(f"{run.baseline}: baseline was trained on other demos (demos_sha256 differs); "
-                         f"retrain it with `python train.py --arm act --task {task} --preset {preset.name}`")
+                         f"retrain it with `python train.py --arm act --task {task} --preset "
+                         f"{preset.baseline_preset or preset.name}`")
     model = act.ACTPolicy.from_baseline(policy_from_checkpoint(base), st.arm, afm_config(preset, st.arm))
     if st.frozen_future_encoders:
         for backbone in model.future.encoders.backbones():      # the ResNet-18s; the camera fusion MLP trains

@@ -67,6 +67,34 @@ def test_afm_family_trains_from_the_baseline_and_logs_diagnostics(trained):
     assert lines[0]["lr"] == {"default": SMOKE.lr, "gates": SMOKE.gate_lr}
 
 
+def test_future_loss_compares_the_own_future_with_a_donors(trained, capsys):
+    from tools import future_loss
+    data, runs, _ = trained
+    train.train("afm", TASK, SMOKE, data, runs, episodes=EPISODES, log=lambda *_: None)   # no-op if trained
+    assert future_loss.donors([0, 1, 0, 2], 4) == [1, 2, 3, 0]                  # next demo of another goal
+    assert future_loss.donors([0, 1, 0, 2], 4, same_goal=True) == [2, 2, 0, 0]  # of the same goal, else next
+    assert future_loss.donors(None, 3) == [1, 2, 0]
+    policy, norm, _ = future_loss.load(runs, "smoke", TASK, "afm", 0)
+    demos, _ = train.load_demos(data, TASK, EPISODES, SMOKE)
+    cached = future_loss.cached_inputs(policy, demos)
+    own = future_loss.sample_losses(policy, demos, norm, cached, None)
+    # per-sample means average to Eq. 12 over one batch of every frame
+    items = [(i, t) for i, d in enumerate(demos) for t in range(d.T)]
+    b = train.make_batch(demos, items, policy.cfg.streams, norm, policy.cfg.chunk_size, *cached)
+    with torch.no_grad():
+        out = policy(b["qpos"], b["images"], future_features=b["future_features"], current=b["current"])
+    assert np.concatenate(own).mean() == pytest.approx(policy.loss(out, b["actions"], b["is_pad"])["l1"].item(),
+                                                       rel=1e-5)
+    itself = future_loss.sample_losses(policy, demos, norm, cached, [0, 1])
+    swapped = future_loss.sample_losses(policy, demos, norm, cached, [1, 0])
+    assert all(np.array_equal(a, b) for a, b in zip(own, itself))
+    assert not all(np.array_equal(a, b) for a, b in zip(own, swapped))          # the gates opened a little
+    assert future_loss.main(["--task", TASK, "--preset", "smoke", "--data", data, "--runs", runs,
+                             "--episodes", "0-1", "--against", "none"]) == 0
+    printed = capsys.readouterr().out
+    assert "afm, own future" in printed and "afm, donor: next demo" in printed
+
+
 def test_param_groups_schedule_and_clipping_follow_the_paper():
     paper = train.PRESETS["paper"]
     model = act.ACTPolicy.from_baseline(act.ACTPolicy(train.act_config(SMOKE, TASK), "act"), "afm",

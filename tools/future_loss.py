@@ -13,7 +13,8 @@ with the same goal and the next with another: a policy that reads the goal
 loses accuracy with the second more than with the first; for other tasks the
 donor is the next demo in the list. `--against` adds another checkpoint
 (Zero-Train, say) on the same samples. Printed per quarter of the demo's
-phase t / (T - 1) and overall: content use shows as (b) above (a).
+phase and overall (a sampled frame's phase is its rank among the demo's
+sampled frames, k / (n - 1): t / (T - 1) exactly when --every divides T - 1): content use shows as (b) above (a).
 """
 from __future__ import annotations
 
@@ -80,7 +81,8 @@ def sample_losses(policy: act.ACTPolicy, demos: list[train.Demo], norm: dict, ca
 
 
 def by_quarter(losses: list[np.ndarray]) -> list[float]:
-    """Mean loss per quarter of the phase t / (T - 1), then over all frames."""
+    """Mean loss per quarter of the phase, then over all frames; the k-th of a demo's n sampled frames has
+    phase k / (n - 1) (t / (T - 1) when `every` divides T - 1, within every / T of it otherwise)."""
     phase = np.concatenate([np.linspace(0.0, 1.0, len(x)) for x in losses])
     flat = np.concatenate(losses)
     q = np.minimum((phase * QUARTERS).astype(int), QUARTERS - 1)

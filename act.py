@@ -37,7 +37,6 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 import torchvision
 from torch import Tensor, nn
 from torchvision.ops import FrozenBatchNorm2d
@@ -71,6 +70,7 @@ class ACTConfig:
     tactile_weights: str | None = None  # UniVTAC uses tactile-reconstruction weights; we have none: random
     backbone_norm: str = "frozen_bn"    # ResNet-18 normalisation: ACT's FrozenBatchNorm2d, or "group" (GroupNorm)
     camera_stride: int = 32             # camera trunk output stride: 32 = ResNet-18 (2x2 tokens at 64x64), 16 = 4x4
+    tactile_stride: int = 32            # 32 = ResNet-18, pooled: ONE token per pad (UniVTAC); 16 = a token per cell
 
     def __post_init__(self) -> None:
         self.cameras, self.tactile = tuple(self.cameras), tuple(self.tactile)   # JSON round trips give lists
@@ -95,6 +95,9 @@ class ACTConfig:
         if self.camera_stride not in (16, 32):
             raise ValueError(f"ACTConfig.camera_stride={self.camera_stride}: use 32 (ResNet-18 as it is) or 16 "
                              "(layer4 without its stride: 4x the camera tokens)")
+        if self.tactile_stride not in (16, 32):
+            raise ValueError(f"ACTConfig.tactile_stride={self.tactile_stride}: use 32 (one pooled token per pad) or "
+                             "16 (layer4 without its stride, unpooled: a token per cell, 2x2 at 32x32)")
         names = self.cameras + self.tactile
         if len(set(names)) != len(names):
             raise ValueError(f"ACTConfig stream names must be distinct, got cameras={self.cameras} "
@@ -189,16 +192,27 @@ class CameraEncoder(nn.Module):
 
 
 class TactileEncoder(nn.Module):
-    """ResNet-18 -> global average pool -> linear: ONE token per sensor (as UniVTAC)."""
+    """ResNet-18 -> global average pool -> linear: ONE token per sensor (as UniVTAC).
 
-    def __init__(self, hidden_dim: int, weights: str | None = None, norm: str = "frozen_bn"):
+    With stride 16 (a baseline probe beyond the paper) layer4 keeps its resolution and nothing is pooled: each
+    cell of the pad's feature grid becomes a token, so where on the gel an object presses reaches the encoder
+    as which token, not only as what the pool keeps of it.
+    """
+
+    def __init__(self, hidden_dim: int, weights: str | None = None, norm: str = "frozen_bn", stride: int = 32):
         super().__init__()
+        self.pooled = stride == 32
         self.norm = ImageNorm()
-        self.backbone = resnet18_trunk(weights, norm)
+        self.backbone = resnet18_trunk(weights, norm, stride)
         self.proj = nn.Linear(512, hidden_dim)
 
-    def forward(self, img: Tensor) -> Tensor:             # (B, 3, h, w) -> (B, D)
-        return self.proj(self.backbone(self.norm(img)).mean(dim=(-2, -1)))
+    def forward(self, img: Tensor) -> Tensor:             # (B, 3, h, w) -> (B, D) pooled, else (B, h'*w', D)
+        f = self.backbone(self.norm(img))                 # (B, 512, h', w')
+        return self.proj(f.mean(dim=(-2, -1)) if self.pooled else f.flatten(2).transpose(1, 2))
+
+    def grid(self, img_hw: tuple[int, int]) -> tuple[int, int]:
+        """The token grid of one pad image of size img_hw: (1, 1) pooled."""
+        return (1, 1) if self.pooled else (math.ceil(img_hw[0] / 16), math.ceil(img_hw[1] / 16))
 
 
 def sine_pos_2d(h: int, w: int, dim: int, device: torch.device | None = None) -> Tensor:
@@ -329,8 +343,8 @@ class ACTPolicy(nn.Module):
             {n: CameraEncoder(d, cfg.camera_weights if build_weights else None, cfg.backbone_norm, cfg.camera_stride)
              for n in cfg.cameras})
         self.current_tacs = nn.ModuleDict(
-            {n: TactileEncoder(d, cfg.tactile_weights if build_weights else None, cfg.backbone_norm)
-             for n in cfg.tactile})
+            {n: TactileEncoder(d, cfg.tactile_weights if build_weights else None, cfg.backbone_norm,
+                               cfg.tactile_stride) for n in cfg.tactile})
         self.state_proj = nn.Linear(cfg.state_dim, d)
         self.latent_out_proj = nn.Linear(cfg.latent_dim, d)     # z = 0 gives z0 = its bias (Eq. 11)
         self.latent_proprio_pos = nn.Embedding(2, d)             # learned positions of the latent and proprio tokens
@@ -339,6 +353,9 @@ class ACTPolicy(nn.Module):
         self.decoder = TransformerDecoder(cfg.dec_layers, d, cfg.n_heads, cfg.dim_feedforward, cfg.dropout)
         self.query_embed = nn.Embedding(cfg.chunk_size, d)
         self.action_head = nn.Linear(d, cfg.action_dim)
+        if arm != "act" and cfg.tactile_stride != 32:
+            raise ValueError(f"arm {arm!r} with ACTConfig.tactile_stride={cfg.tactile_stride}: the future memory "
+                             "reads one token per pad and frame (Eq. 3); a tactile grid is a baseline-only probe")
         if arm == "act":
             self.cvae = CVAEEncoder(cfg)
             self.afm_cfg = None
@@ -376,21 +393,30 @@ class ACTPolicy(nn.Module):
 
     # -- memory ----------------------------------------------------------------
     def encode_current(self, images: dict[str, Tensor]) -> tuple[Tensor, tuple[tuple[int, int], ...]]:
-        """-> M_current (B, M, D) = [camera tokens..., tactile tokens] and each camera's feature grid (h, w)."""
+        """-> M_current (B, M, D) = [camera tokens..., tactile tokens] and each stream's token grid (h, w): the
+        cameras', then the pads' ((1, 1) for a pooled pad)."""
         tokens, grids = [], []
         for name, enc in self.current_cams.items():
             f = enc(images[name])                                               # (B, D, h, w)
             tokens.append(f.flatten(2).transpose(1, 2))                         # (B, h*w, D)
             grids.append(tuple(f.shape[-2:]))
-        if self.current_tacs:
-            tokens.append(torch.stack([enc(images[n]) for n, enc in self.current_tacs.items()], dim=1))  # (B, T, D)
+        for name, enc in self.current_tacs.items():
+            t = enc(images[name])                                               # (B, D) pooled, else (B, h*w, D)
+            tokens.append(t[:, None] if enc.pooled else t)
+            grids.append(enc.grid(tuple(images[name].shape[-2:])))
         return torch.cat(tokens, dim=1), tuple(grids)
 
     def current_pos(self, grids: tuple[tuple[int, int], ...], device: torch.device) -> Tensor:
-        """Positions of M_current (M, D): a 2-D sine grid per camera, the learned tactile positions."""
-        d = self.cfg.hidden_dim
-        pos = [sine_pos_2d(h, w, d, device) for h, w in grids]
-        return torch.cat(pos + ([self.tactile_pos.weight] if self.current_tacs else []), dim=0)
+        """Positions of M_current (M, D): a 2-D sine grid per camera, a learned position per pad (plus the sine
+        grid of its cells where the pad gives a token per cell)."""
+        d, n_cams = self.cfg.hidden_dim, len(self.cfg.cameras)
+        pos = [sine_pos_2d(h, w, d, device) for h, w in grids[:n_cams]]
+        if self.current_tacs:
+            tac = self.tactile_pos.weight                                       # (T, D)
+            if self.cfg.tactile_stride != 32:
+                tac = torch.cat([p + sine_pos_2d(h, w, d, device) for p, (h, w) in zip(tac, grids[n_cams:])])
+            pos.append(tac)
+        return torch.cat(pos, dim=0)
 
     def current_memory(self, qpos: Tensor, images: dict[str, Tensor],
                        current: tuple[Tensor, tuple] | None = None) -> tuple[Tensor, Tensor, Tensor]:
@@ -452,7 +478,7 @@ class ACTPolicy(nn.Module):
             raise ValueError(f"qpos must be (B, {self.cfg.state_dim}), got {tuple(qpos.shape)}")
         if current is not None:
             tokens, grids = current
-            expect = sum(h * w for h, w in grids) + len(self.cfg.tactile)
+            expect = sum(h * w for h, w in grids)
             if tokens.ndim != 3 or tokens.shape[0] != qpos.shape[0] or tokens.shape[1] != expect:
                 raise ValueError(f"current must be encode_current's (tokens (B, {expect}, D), grids {grids}); "
                                  f"got tokens {tuple(tokens.shape)}")

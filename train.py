@@ -167,6 +167,8 @@ WHY = {  # printed beside each deviation when a run starts; the measurements beh
                      "encoders are frozen and cached)",
     "baseline_preset": "re-runs only the AFM stage, from that preset's baseline checkpoint",
     "act.tactile": "vision-only ACT (UniVTAC's Table I ablation): no tactile stream is read",
+    "act.tactile_stride": "a probe of what touch can give: a token per cell of each pad's grid, not one pooled "
+                          "token (baseline only)",
     "afm.gate_init": "a recipe trial: slots visible from the first step (the paper's gates start at 0)",
     "diag_every": "shorter run",
     "ckpt_every": "shorter run, resumable more often",

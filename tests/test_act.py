@@ -57,6 +57,7 @@ def test_config_defaults_are_the_paper_numbers():
     (dict(cameras=("tac_left",)), "distinct"),
     (dict(dec_layers=0), "dec_layers"),
     (dict(camera_stride=8), "camera_stride"),
+    (dict(tactile_stride=8), "tactile_stride"),
 ])
 def test_config_rejects_bad_values(kw, words):
     with pytest.raises(ValueError, match=words):
@@ -113,6 +114,27 @@ def test_camera_stride_16_gives_four_times_the_camera_tokens_with_the_same_param
     fine.load_state_dict(baseline.state_dict())
     assert fine.current_tacs["tac_left"].backbone.layer4[0].conv1.stride == (2, 2)     # tactile trunks untouched
     assert fine(b["qpos"], b["images"], b["actions"], b["is_pad"])["a_hat"].shape == (2, cfg.chunk_size, cfg.action_dim)
+
+
+def test_tactile_stride_16_gives_each_pad_a_grid_of_tokens_and_the_afm_family_refuses_it(baseline):
+    """tactile_stride=16 (the touch probe): a 32x32 pad -> a 2x2 grid of tokens, each at its pad's learned
+    position plus the cell's sine position (where on the gel a press is becomes which token it is in); same
+    parameter shapes as the pooled pads (a stride-32 state_dict loads); the future memory reads one token per
+    pad and frame, so the AFM family refuses the grid."""
+    cfg = tiny_cfg(tactile_stride=16)
+    grid, b = build(cfg), make_batch(cfg, size=64)
+    b["images"] = {**b["images"], **{n: torch.rand(2, 3, 32, 32) for n in cfg.tactile}}
+    tokens, grids = grid.encode_current(b["images"])
+    assert tokens.shape == (2, 2 * 2 + 2 * 4, cfg.hidden_dim) and grids == ((2, 2), (2, 2), (2, 2))
+    pos = grid.current_pos(grids, torch.device("cpu"))
+    cells = sine_pos_2d(2, 2, cfg.hidden_dim)
+    assert torch.equal(pos[4:8], grid.tactile_pos.weight[0] + cells)
+    assert torch.equal(pos[8:], grid.tactile_pos.weight[1] + cells)
+    assert {k: v.shape for k, v in grid.state_dict().items()} == {k: v.shape for k, v in baseline.state_dict().items()}
+    assert grid(b["qpos"], b["images"], b["actions"], b["is_pad"])["a_hat"].shape == (2, cfg.chunk_size, cfg.action_dim)
+    assert grid._check(b["qpos"], b["images"], (tokens, grids)) is None
+    with pytest.raises(ValueError, match="tactile_stride=16"):
+        ACTPolicy(cfg, "ifm")
 
 
 def test_images_are_imagenet_normalised_inside_the_model(baseline):

@@ -330,3 +330,35 @@ def test_config_from_json_lists_and_bad_values():
         T.TactileConfig(size=(2, 32))
     with pytest.raises(ValueError, match="depth_range"):
         T.TactileConfig(depth_range=0.02)
+
+
+def test_touch_signal_reads_contact_spread_and_the_gripper_bit(tmp_path, capsys):
+    """tools.touch_signal on hand-made demos: a press shown for the last 3 of 5 frames while the gripper is
+    closed is 60 % contact, predicted on every frame by the width; the same press in every demo has zero
+    spread between demos, the press moved on the pad has a positive one; the CLI refuses missing demos."""
+    from conftest import write_demo_folder
+    from tools import touch_signal
+
+    blank = T.no_contact_image(CFG, "left")
+
+    def demo(col: int) -> dict:
+        pressed = blank.copy()
+        pressed[8:24, col:col + 8] = 255
+        images = np.stack([blank] * 2 + [pressed] * 3)
+        width = np.array([0.08, 0.08, 0.05, 0.05, 0.05], np.float32)
+        return {"images": {"tac_left": images}, "qpos": np.pad(width[:, None], ((0, 0), (7, 0)))}
+
+    same = touch_signal.pad_signal([demo(4), demo(4)], "tac_left", blank, threshold=2.0)
+    assert same["contact_share"] == pytest.approx(0.6) and same["demos_in_contact"] == 2
+    assert same["spread"] == 0.0 and same["in_contact"] == 0.0
+    assert same["width_accuracy"] == 1.0 and 0.05 < same["width_cut"] <= 0.08
+    moved = touch_signal.pad_signal([demo(4), demo(20)], "tac_left", blank, threshold=2.0)
+    assert moved["spread"] > 0.3
+    assert touch_signal.best_threshold_accuracy(np.array([0.1, 0.2]), np.array([False, True]))[0] == 0.5
+
+    data = write_demo_folder(tmp_path, "put_shelf", range(3), T=6, tactile_size=CFG.size)
+    assert touch_signal.main(["--task", "put_shelf", "--data", data, "--episodes", "0-2"]) == 0
+    out = capsys.readouterr().out
+    assert "tac_left: contact" in out and "tac_right: contact" in out and "gripper width" in out
+    assert touch_signal.main(["--task", "put_shelf", "--data", data, "--episodes", "0-3"]) == 2
+    assert "lacks some of episodes 0-3" in capsys.readouterr().err

@@ -15,7 +15,6 @@ import act
 import evaluate as ev
 import oracle
 import sim_tasks
-import storage
 import train
 from conftest import write_demo_folder
 
@@ -421,6 +420,25 @@ def test_camera_stride_16_trains_the_baseline_and_the_afm_family_on_the_finer_gr
     assert model.current_cams["cam_high"](frame).shape[-2:] == (h // 16, w // 16)
     final = train.train("ifm", TASK, fine, data, str(tmp_path), episodes=EPISODES, log=lambda *_: None)
     assert torch.load(final, weights_only=False)["act_config"]["camera_stride"] == 16
+
+
+def test_tactile_stride_16_trains_the_baseline_on_a_grid_per_pad_and_the_afm_stage_refuses_it(trained, tmp_path):
+    """--set act.tactile_stride=16: a named deviation; the baseline trains and evaluates on 2x2 tokens per pad;
+    an AFM-family stage from that baseline stops with a one-line reason before training."""
+    data, _, _ = trained
+    grid = train.override(SMOKE, ["act.tactile_stride=16"])
+    assert train.deviations(grid)["act.tactile_stride"] == (32, 16) and "act.tactile_stride" in train.WHY
+    base = train.train("act", TASK, grid, data, str(tmp_path), episodes=EPISODES, log=lambda *_: None)
+    model = train.policy_from_checkpoint(train.load_checkpoint(base, "act", TASK, "smoke")).eval()
+    h, w = grid.tactile_size
+    images = {n: torch.rand(1, 3, *(grid.image_size if n in model.cfg.cameras else grid.tactile_size))
+              for n in model.cfg.streams}
+    tokens, grids = model.encode_current(images)
+    assert grids[len(model.cfg.cameras):] == ((-(-h // 16), -(-w // 16)),) * 2
+    assert tokens.shape[1] == sum(a * b for a, b in grids)
+    assert model(torch.zeros(1, model.cfg.state_dim), images)["a_hat"].shape[1] == model.cfg.chunk_size
+    with pytest.raises(ValueError, match="tactile_stride=16"):
+        train.train("ifm", TASK, grid, data, str(tmp_path), episodes=EPISODES, log=lambda *_: None)
 
 
 def test_random_shift_is_keyed_by_seed_and_step_and_crops_the_padded_image():

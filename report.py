@@ -548,7 +548,8 @@ def seed_tables(results_dir: str, tasks: Sequence[str]) -> tuple[Table, Table]:
     """The AFM stage trained with several seeds from one baseline (beyond the paper): per task and condition
     the count of every seed and their sum, then the paper's comparisons per seed and pooled over seeds (the
     discordant episodes of every seed summed). The baseline is the same checkpoint for every seed: its seed-0
-    rollouts pair with each seed's."""
+    rollouts pair with each seed's, and a comparison with it is not pooled (its 50 episodes would count once
+    per seed, and McNemar's test would read them as independent pairs)."""
     tallies = {k: tally(folder, tasks) for k, folder in seed_folders(results_dir).items()}
     seeds = list(tallies)
     base = tallies[0]
@@ -574,8 +575,9 @@ def seed_tables(results_dir: str, tasks: Sequence[str]) -> tuple[Table, Table]:
                         for k in seeds]
             present = [d for d in per_seed if d is not None]
             if present:
+                pooled = MISSING if "act" in (a, b) else paired_text(sum(present[1:], present[0]))
                 pair_rows.append((f"{TITLES[task]}: {condition_label(a)} vs {condition_label(b)}",
-                                  [(paired_text(d), "") for d in (*per_seed, sum(present[1:], present[0]))]))
+                                  [(paired_text(d), "") for d in per_seed] + [(pooled, "")]))
     header = [*(f"seed {k}" for k in seeds)]
     footer = base.footer(results_dir) + f"; seeds {', '.join(map(str, seeds))} from `{results_dir}/seed<k>/`"
     counts = Table(["Task: condition", *header, "All seeds"], count_rows, [],
@@ -583,7 +585,8 @@ def seed_tables(results_dir: str, tasks: Sequence[str]) -> tuple[Table, Table]:
                    "with the Wilson 95 % interval. Measured by this project in pybullet.", footer)
     pairs = Table(["Task: A vs B", *header, "Pooled over seeds"], pair_rows, [],
                   "Paired differences per AFM-stage seed, A minus B in points (only A : only B, exact McNemar p); "
-                  "pooled: discordant episodes summed over seeds. Measured by this project in pybullet.", footer)
+                  "pooled: discordant episodes summed over seeds (not against the baseline: its one checkpoint's episodes "
+                  "would count once per seed). Measured by this project in pybullet.", footer)
     return counts, pairs
 
 

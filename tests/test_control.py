@@ -288,7 +288,7 @@ def test_seed_tables_count_per_seed_and_pool_discordant_episodes(tmp_path):
     assert [c for c, _ in rows["Put Shelf Choice (control): AFM Oracle vs IFM"]] == [
         "+25.0 pts (1:0, p 1)", "+50.0 pts (2:0, p 0.5)", "+37.5 pts (3:0, p 0.25)"]
     assert [c for c, _ in rows["Put Shelf Choice (control): AFM Oracle vs UniVTAC-ACT*"]] == [   # seed 0's baseline
-        "+25.0 pts (2:1, p 1)", "+25.0 pts (2:1, p 1)", "+25.0 pts (4:2, p 0.69)"]
+        "+25.0 pts (2:1, p 1)", "+25.0 pts (2:1, p 1)", report.MISSING]           # its episodes once, not per seed
     written = report.write_tables(str(tmp_path))
     assert os.path.join(str(tmp_path), "seeds.md") in written
 

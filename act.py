@@ -206,13 +206,16 @@ class TactileEncoder(nn.Module):
         self.backbone = resnet18_trunk(weights, norm, stride)
         self.proj = nn.Linear(512, hidden_dim)
 
-    def forward(self, img: Tensor) -> Tensor:             # (B, 3, h, w) -> (B, D) pooled, else (B, h'*w', D)
+    def tokens(self, img: Tensor) -> tuple[Tensor, tuple[int, int]]:
+        """-> the pad's tokens (B, h'*w', D) and their grid (h', w'): (B, 1, D) and (1, 1) pooled."""
         f = self.backbone(self.norm(img))                 # (B, 512, h', w')
-        return self.proj(f.mean(dim=(-2, -1)) if self.pooled else f.flatten(2).transpose(1, 2))
+        if self.pooled:
+            return self.proj(f.mean(dim=(-2, -1)))[:, None], (1, 1)
+        return self.proj(f.flatten(2).transpose(1, 2)), tuple(f.shape[-2:])
 
-    def grid(self, img_hw: tuple[int, int]) -> tuple[int, int]:
-        """The token grid of one pad image of size img_hw: (1, 1) pooled."""
-        return (1, 1) if self.pooled else (math.ceil(img_hw[0] / 16), math.ceil(img_hw[1] / 16))
+    def forward(self, img: Tensor) -> Tensor:             # (B, 3, h, w) -> (B, D) pooled, else (B, h'*w', D)
+        tokens, _ = self.tokens(img)
+        return tokens[:, 0] if self.pooled else tokens
 
 
 def sine_pos_2d(h: int, w: int, dim: int, device: torch.device | None = None) -> Tensor:
@@ -401,9 +404,9 @@ class ACTPolicy(nn.Module):
             tokens.append(f.flatten(2).transpose(1, 2))                         # (B, h*w, D)
             grids.append(tuple(f.shape[-2:]))
         for name, enc in self.current_tacs.items():
-            t = enc(images[name])                                               # (B, D) pooled, else (B, h*w, D)
-            tokens.append(t[:, None] if enc.pooled else t)
-            grids.append(enc.grid(tuple(images[name].shape[-2:])))
+            t, grid = enc.tokens(images[name])                                  # (B, h*w, D); pooled: h = w = 1
+            tokens.append(t)
+            grids.append(grid)
         return torch.cat(tokens, dim=1), tuple(grids)
 
     def current_pos(self, grids: tuple[tuple[int, int], ...], device: torch.device) -> Tensor:

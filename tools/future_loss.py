@@ -14,7 +14,8 @@ loses accuracy with the second more than with the first; for other tasks the
 donor is the next demo in the list. `--against` adds another checkpoint
 (Zero-Train, say) on the same samples. Printed per quarter of the demo's
 phase and overall (a sampled frame's phase is its rank among the demo's
-sampled frames, k / (n - 1): t / (T - 1) exactly when --every divides T - 1): content use shows as (b) above (a).
+sampled frames, k / (n - 1): t / (T - 1) exactly when --every divides
+T - 1): content use shows as (b) above (a).
 """
 from __future__ import annotations
 

@@ -99,6 +99,10 @@ class TaskData:
             raise ValueError(f"{storage.manifest_path(self.data_dir, self.task)}: no verified demo for evaluation "
                              f"episode(s) {compact(missing)}; record them with `python sim_tasks.py --task "
                              f"{self.task} --episodes {compact(missing)} --preset {preset} --out {self.data_dir}`")
+        forced = [e for e, row in rows.items() if "goal" in row]
+        if forced:
+            raise ValueError(f"episode(s) {compact(forced)} of {self.task}: goal variants train only "
+                             "(sim_tasks.episode_reset); a rollout's goal is drawn from its seed, so evaluate 50-99")
         return {e: int(row["seed"]) for e, row in rows.items()}
 
     def check_sim(self, sim: sim_tasks.SimConfig) -> None:

@@ -290,10 +290,14 @@ class Env:
         self.streak = 0                   # consecutive calls (up to now) at which the task's predicate held
         self.last_action = np.zeros(8, np.float32)
         self.seed: int | None = None
+        self.goal: int | None = None      # a positive control's forced goal (None: drawn from the seed)
         self.num_world_bodies = 0
 
     # -- lifecycle
-    def reset(self, seed: int, render: bool = True) -> dict:
+    def reset(self, seed: int, render: bool = True, goal: int | None = None) -> dict:
+        """The world of `seed`; `goal` forces a positive control's goal (its scene stays the seed's)."""
+        if goal is not None and not 0 <= goal < getattr(self.task, "n_compartments", 0):
+            raise ValueError(f"goal={goal}: task {self.task.name!r} has no such goal to force")
         c = self.client
         p.resetSimulation(physicsClientId=c)
         p.setPhysicsEngineParameter(fixedTimeStep=1.0 / self.sim.physics_hz, physicsClientId=c)
@@ -305,7 +309,7 @@ class Env:
             p.resetJointState(self.robot, j, q, physicsClientId=c)
         for j in PANDA_FINGER_JOINTS:
             p.resetJointState(self.robot, j, PANDA_MAX_WIDTH / 2, physicsClientId=c)
-        self.seed = int(seed)
+        self.seed, self.goal = int(seed), goal
         self.scene = self.task.build(self, np.random.default_rng(self.seed))
         self.num_world_bodies = p.getNumBodies(physicsClientId=c)
         self.tactile_sensors = ()
@@ -930,14 +934,13 @@ class PutShelfChoice(PutShelf):
                       "shown by nothing in the scene)")
     n_compartments = 3
     pitch = 2 * PutShelf.inner_half + 0.01
-    goal: int | None = None               # tests: force the target compartment (the scene is drawn unchanged)
 
     def build(self, env, rng):
         xs, ys = rng.uniform(0.56, 0.62), rng.uniform(-0.01, 0.01)
         start = (rng.uniform(0.38, 0.45), rng.uniform(-0.12, 0.12))
         goal = int(rng.integers(self.n_compartments))    # drawn last: nothing above depends on it
-        if self.goal is not None:
-            goal = self.goal
+        if env.goal is not None:                         # forced (Env.reset's goal): the scene is drawn unchanged
+            goal = env.goal
         k = self.n_compartments
         board = self.add_shelf(env, xs, ys, k * self.pitch / 2 + 0.005,         # the outer walls and k - 1 dividers
                                [(i - k / 2) * self.pitch for i in range(k + 1)])
@@ -1507,10 +1510,13 @@ class Episode:
     action: np.ndarray                    # (T, 8) float32: action of policy call frame_every * t
     action_calls: np.ndarray              # (P, 8) float32: action of every policy call
     final_state: np.ndarray = field(repr=False, default_factory=lambda: np.zeros(0))
+    goal: int | None = None               # a positive control's forced goal (None: drawn from the seed)
 
 
-def run_expert(env: Env, seed: int, render: bool = True, policy: Iterator[np.ndarray] | None = None) -> Episode:
-    """Reset to `seed` and act until success (early stop), the horizon, or the expert gives up.
+def run_expert(env: Env, seed: int, render: bool = True, policy: Iterator[np.ndarray] | None = None,
+               goal: int | None = None) -> Episode:
+    """Reset to `seed` (and `goal`, see Env.reset) and act until success (early stop), the horizon, or the
+    expert gives up.
 
     Frame t is the observation the policy sees at call frame_every * t and
     `action` holds the action commanded at that call (ACT layout), so only
@@ -1518,7 +1524,7 @@ def run_expert(env: Env, seed: int, render: bool = True, policy: Iterator[np.nda
     expert (replay, perturbation tests); it may use env.last_action.
     """
     fe = env.sim.frame_every
-    obs = env.reset(seed, render=render)
+    obs = env.reset(seed, render=render, goal=goal)
     actions = env.task.expert(env) if policy is None else policy
     qpos, images, stored, calls = [], {}, [], []
     while not env.success() and env.calls < env.horizon:
@@ -1538,12 +1544,12 @@ def run_expert(env: Env, seed: int, render: bool = True, policy: Iterator[np.nda
             env.track_tactile()
     return Episode(env.task.name, int(seed), env.success(), np.array(qpos, np.float32).reshape(-1, 8),
                    {k: np.stack(v) for k, v in images.items()}, np.array(stored, np.float32).reshape(-1, 8),
-                   np.array(calls, np.float32).reshape(-1, 8), env.state_vector())
+                   np.array(calls, np.float32).reshape(-1, 8), env.state_vector(), goal)
 
 
-def replay(env: Env, seed: int, action_calls: np.ndarray) -> Episode:
+def replay(env: Env, seed: int, action_calls: np.ndarray, goal: int | None = None) -> Episode:
     """Run recorded per-call actions from the same reset (verification, render off)."""
-    return run_expert(env, seed, render=False, policy=iter(np.asarray(action_calls, np.float32)))
+    return run_expert(env, seed, render=False, policy=iter(np.asarray(action_calls, np.float32)), goal=goal)
 
 
 # ----------------------------------------------------------------------------- HDF5 episodes
@@ -1553,9 +1559,30 @@ def episode_seed(episode: int, attempt: int) -> int:
     return int(episode) + 1_000_000 * int(attempt)
 
 
+GOAL_VARIANTS = 1000   # a positive control's episode 1000 + 100 g + i: its scene i with the goal forced to g
+
+
+def episode_reset(task: str, episode: int, attempt: int) -> tuple[int, int | None]:
+    """(reset seed, forced goal) of an episode's attempt.
+
+    A positive control's episodes from GOAL_VARIANTS on demonstrate one scene with every goal (train.py's
+    afm_every_goal): 1000 + 100 g + i is scene i (episode i's seed) placed into compartment g, so
+    1000 + 100 g + i equals demo i bit for bit where g is i's own goal. Every other episode is its own
+    seed with the goal drawn from it.
+    """
+    if task not in CONTROLS or episode < GOAL_VARIANTS:
+        return episode_seed(episode, attempt), None
+    goal, scene = divmod(episode - GOAL_VARIANTS, 100)
+    if goal >= CONTROLS[task].n_compartments:
+        raise ValueError(f"episode {episode} of {task}: goal variants are {GOAL_VARIANTS} + 100 g + i with "
+                         f"g < {CONTROLS[task].n_compartments} compartments and scene i < 100")
+    return episode_seed(scene, attempt), goal
+
+
 def write_episode(path: str, ep: Episode, episode: int, sim: SimConfig, task: Task) -> None:
     """The demo format's file (`storage.write_episode`) with the attributes the oracle and audits check."""
-    attrs = dict(task=task.name, episode=int(episode), seed=ep.seed, success=bool(ep.success),
+    forced = {} if ep.goal is None else {"goal": int(ep.goal)}
+    attrs = dict(task=task.name, episode=int(episode), seed=ep.seed, **forced, success=bool(ep.success),
                  predicate_version=task.predicate_version, physics_hz=sim.physics_hz,
                  control_hz=sim.control_hz, frame_every=sim.frame_every, cameras=json.dumps(list(task.cameras)),
                  sim_config=json.dumps(sim.to_dict()), num_calls=len(ep.action_calls))
@@ -1574,7 +1601,7 @@ def verify(task: str, sim: SimConfig, ep: Episode) -> bool:
     (pybullet is deterministic after a rebuild).
     """
     with make_env(task, sim) as fresh:
-        again = replay(fresh, ep.seed, ep.action_calls)
+        again = replay(fresh, ep.seed, ep.action_calls, ep.goal)
     return bool(again.success and np.array_equal(again.final_state, ep.final_state))
 
 
@@ -1587,13 +1614,14 @@ def record_episode(task: str, episode: int, out_dir: str, sim: SimConfig, max_at
     row: dict = {"seed": None, "attempts": 0, "success": False, "verified": False}
     first_try = False
     for attempt in range(max_attempts):
-        ep = run_expert(env, episode_seed(episode, attempt), render=True)
+        seed, goal = episode_reset(task, episode, attempt)
+        ep = run_expert(env, seed, render=True, goal=goal)
         row["attempts"] = attempt + 1
         if ep.success and verify(task, sim, ep):
             first_try = attempt == 0
             path = storage.episode_path(out_dir, task, episode)
             write_episode(path, ep, episode, sim, env.task)
-            row.update(seed=ep.seed, frames=len(ep.qpos), calls=len(ep.action_calls), success=True, verified=True,
+            row.update(seed=ep.seed, **({} if goal is None else {"goal": goal}), frames=len(ep.qpos), calls=len(ep.action_calls), success=True, verified=True,
                        sha256=storage.file_sha256(path), file=os.path.basename(path))
             break
     return {"episode": episode, "row": row, "first_try": first_try, "seconds": time.perf_counter() - t0}

@@ -100,6 +100,9 @@ class Preset:
     ckpt_every: int = 500
     baseline_preset: str | None = None   # the preset whose trained baseline the AFM family starts from (None:
                                          # this one); a preset that only re-runs the AFM stage names another
+    afm_every_goal: bool = False     # a positive control only, beyond the paper: the AFM stage trains on every
+                                     # goal of each training scene (sim_tasks.episode_reset), the baseline on
+                                     # the scenes' own goals
 
     def validate(self) -> None:
         """The model configs validate themselves when built; what is left is the protocol's own numbers."""
@@ -170,6 +173,8 @@ WHY = {  # printed beside each deviation when a run starts; the measurements beh
     "act.tactile_stride": "a probe of what touch can give: a token per cell of each pad's grid, not one pooled "
                           "token (baseline only)",
     "afm.gate_init": "a recipe trial: slots visible from the first step (the paper's gates start at 0)",
+    "afm_every_goal": "a recipe trial on the control: one scene with every goal, so only the future tells the "
+                      "training demos apart (with one goal per scene a goal-blind policy fits them as well)",
     "diag_every": "shorter run",
     "ckpt_every": "shorter run, resumable more often",
 }
@@ -208,6 +213,15 @@ class Demo:
     @property
     def T(self) -> int:
         return len(self.qpos)
+
+
+def goal_variants(task: str, episodes) -> list[int]:
+    """afm_every_goal: each of a control's scenes `episodes` with every goal (sim_tasks.episode_reset)."""
+    if task not in sim_tasks.CONTROLS:
+        raise ValueError(f"--set afm_every_goal=true: --task {task} has one goal per scene; only a positive "
+                         f"control ({', '.join(sim_tasks.CONTROLS)}) has goals to vary")
+    goals = range(sim_tasks.CONTROLS[task].n_compartments)
+    return [sim_tasks.GOAL_VARIANTS + 100 * g + int(e) for g in goals for e in episodes]
 
 
 def demos_digest(manifest: dict, episodes) -> str:
@@ -587,18 +601,20 @@ def run_paths(runs: str, preset: Preset, task: str, st: Stage, seed: int = 0) ->
                os.path.join(out_dir, "log.jsonl"), base, sha)
 
 
-def already_trained(run: Run, st: Stage, task: str, preset: Preset) -> bool:
-    """--resume skips a run whose final.pt reached the requested step from the current baseline."""
+def already_trained(run: Run, st: Stage, task: str, preset: Preset, episodes: list[int]) -> bool:
+    """--resume skips a run whose final.pt reached the requested step from the current baseline and demos."""
     if not os.path.isfile(run.final):
         return False
     trained = load_checkpoint(run.final, st.arm, task, preset.name)
-    return trained["step"] == st.steps and trained.get("baseline_sha256") == run.baseline_sha
+    return (trained["step"] == st.steps and trained.get("baseline_sha256") == run.baseline_sha
+            and trained["data"]["train_episodes"] == episodes)
 
 
 def build_policy(st: Stage, task: str, preset: Preset, run: Run, demos_sha: str, norm: dict
                  ) -> tuple[act.ACTPolicy, dict]:
     """A fresh baseline, or an AFM-family policy initialised from the baseline checkpoint (whose
-    normalisation statistics it keeps); returns (policy, normalisation)."""
+    normalisation statistics it keeps); returns (policy, normalisation). demos_sha: the demos the baseline
+    must have been trained on."""
     if not st.from_baseline:
         return act.ACTPolicy(act_config(preset, task), st.arm), norm
     base = load_checkpoint(run.baseline, "act", task, preset.baseline_preset or preset.name)
@@ -614,7 +630,7 @@ def build_policy(st: Stage, task: str, preset: Preset, run: Run, demos_sha: str,
 
 
 def restore(run: Run, st: Stage, task: str, preset: Preset, model: act.ACTPolicy, optimizer, scheduler,
-            log) -> int:
+            log, episodes: list[int]) -> int:
     """With --resume, load resume.pt (model, optimizer, schedule) and return its step; else 0."""
     if not os.path.isfile(run.resume):
         log(f"--resume: no {run.resume} yet, starting from step 0")
@@ -623,6 +639,9 @@ def restore(run: Run, st: Stage, task: str, preset: Preset, model: act.ACTPolicy
     if state.get("baseline_sha256") != run.baseline_sha:
         raise ValueError(f"{run.resume}: started from another baseline checkpoint than {run.baseline}; "
                          "delete it (or run without --resume) to train from the current baseline")
+    if state["data"]["train_episodes"] != episodes:
+        raise ValueError(f"{run.resume}: trained on other episodes than this run's; delete it (or pass --runs "
+                         "another folder) to train on these")
     model.load_state_dict(state["model"])
     try:
         optimizer.load_state_dict(state["optimizer"])
@@ -645,17 +664,19 @@ def train(arm: str, task: str, preset: Preset, data_dir: str, runs: str, seed: i
                          f"{preset.baseline_preset}`")
     run = run_paths(runs, preset, task, st, seed)
     os.makedirs(run.out_dir, exist_ok=True)
-    if resume and already_trained(run, st, task, preset):
+    scenes = [int(e) for e in (split_episodes(task)["train"] if episodes is None else episodes)]
+    episodes = goal_variants(task, scenes) if preset.afm_every_goal and st.from_baseline else scenes
+    if resume and already_trained(run, st, task, preset, episodes):
         log(f"[{arm} {task}] {run.final} is already trained to step {st.steps}: nothing to resume")
         return run.final
-    episodes = list(split_episodes(task)["train"] if episodes is None else episodes)
     demos, demos_sha = load_demos(data_dir, task, episodes, preset)
+    baseline_demos = demos_sha if episodes == scenes else demos_digest(storage.load_manifest(data_dir, task), scenes)
     torch.manual_seed(seed)
-    model, norm = build_policy(st, task, preset, run, demos_sha, norm_stats(demos))
+    model, norm = build_policy(st, task, preset, run, baseline_demos, norm_stats(demos))
     dd = init_dist() if not dist.is_initialized() else Dist(dist.get_rank(), dist.get_world_size())
     model.to(dd.device)
     optimizer, scheduler = build_optimizer(model, st)
-    start = restore(run, st, task, preset, model, optimizer, scheduler, log) if resume else 0
+    start = restore(run, st, task, preset, model, optimizer, scheduler, log, episodes) if resume else 0
     if not st.from_baseline and dd.device.type == "cpu":
         conv_weights_in_run_layout(model, optimizer, preset)
     meta = functools.partial(checkpoint_meta, arm, task, preset, model=model, norm=norm, demos_sha=demos_sha,
@@ -895,6 +916,8 @@ def run_task(args: argparse.Namespace, preset: Preset, task: str, arms: tuple[st
         splits = split_episodes(task)
         episodes = splits["train"]
         needed = sorted(set(episodes) | set(splits["dev"]) | set(splits["eval"]))
+    if preset.afm_every_goal:
+        needed = sorted(set(needed) | set(goal_variants(task, episodes)))
     if not torchrun:
         ensure_demos(task, preset, args.data, needed, args.workers)
     base = baseline_path(args.runs, preset, task)

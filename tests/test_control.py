@@ -3,7 +3,6 @@ touch-blind evaluation, the vision-only baseline, AFM-stage seeds, the content-s
 paper's third comparison in the pairs table."""
 from __future__ import annotations
 
-import copy
 import json
 import os
 
@@ -25,12 +24,6 @@ CONTROL = "put_shelf_choice"
 SIM = st.SimConfig(image_size=(32, 32), tactile=(32, 32))
 
 
-def control_with_goal(goal: int | None) -> st.Task:
-    task = copy.copy(st.CONTROLS[CONTROL])
-    task.goal = goal
-    return task
-
-
 # ---------------------------------------------------------------------------
 # The control task
 # ---------------------------------------------------------------------------
@@ -50,8 +43,8 @@ def test_initial_observation_does_not_disclose_the_goal(seed):
     """Every camera, both tactile images and qpos are bitwise the same whichever compartment is the goal."""
     observations, targets = [], []
     for goal in range(st.CONTROLS[CONTROL].n_compartments):
-        with st.Env(control_with_goal(goal), SIM) as env:
-            observations.append(env.reset(seed))
+        with st.make_env(CONTROL, SIM) as env:
+            observations.append(env.reset(seed, goal=goal))
             targets.append(env.scene["target"])
     first = observations[0]
     assert set(first["images"]) == {"cam_high", "tac_left", "tac_right"}
@@ -65,19 +58,19 @@ def test_initial_observation_does_not_disclose_the_goal(seed):
 def test_goal_is_drawn_from_the_seed_after_the_scene():
     goals = []
     for seed in range(12):
-        with st.Env(control_with_goal(None), SIM) as env:
+        with st.make_env(CONTROL, SIM) as env:
             env.reset(seed, render=False)
             goals.append(env.scene["goal"])
     assert set(goals) == {0, 1, 2}
-    with st.Env(control_with_goal(None), SIM) as env:
+    with st.make_env(CONTROL, SIM) as env:
         env.reset(3, render=False)
         assert env.scene["goal"] == goals[3]                            # the same seed, the same goal
 
 
 def test_predicate_is_false_in_a_wrong_compartment():
     """The expert places into compartment 0; judged against compartment 1 or 2 the predicate fails."""
-    with st.Env(control_with_goal(0), SIM) as env:
-        ep = st.run_expert(env, 4, render=False)
+    with st.make_env(CONTROL, SIM) as env:
+        ep = st.run_expert(env, 4, render=False, goal=0)
         assert ep.success and env.predicate()
         assert env.task.outcome(env) == {"goal": 0, "placed": 0}
         for wrong in (1, 2):
@@ -86,9 +79,40 @@ def test_predicate_is_false_in_a_wrong_compartment():
 
 
 def test_expert_succeeds_on_at_least_95_percent_of_seeds():
-    with st.Env(control_with_goal(None), SIM) as env:
+    with st.make_env(CONTROL, SIM) as env:
         wins = [st.run_expert(env, seed, render=False).success for seed in range(20)]
     assert sum(wins) >= 19, wins
+
+
+def test_goal_variants_demonstrate_one_scene_with_every_goal(tmp_path):
+    """Episode 1000 + 100 g + i is scene i forced to goal g: recorded, the variant of i's own goal is demo i
+    bit for bit, the others place elsewhere from the same first frame; evaluation refuses them."""
+    assert st.episode_reset(CONTROL, 1203, 1) == (st.episode_seed(3, 1), 2)
+    assert st.episode_reset(CONTROL, 3, 0) == (3, None)
+    assert st.episode_reset("put_shelf", 1203, 0) == (1203, None)       # only a control has goals to force
+    with pytest.raises(ValueError, match="goal variants"):
+        st.episode_reset(CONTROL, 1300, 0)
+    with st.make_env(CONTROL, SIM) as env, pytest.raises(ValueError, match="no such goal"):
+        env.reset(0, goal=3)
+    with st.make_env(CONTROL, SIM) as env:
+        env.reset(0, render=False)
+        own = env.scene["goal"]
+    other = (own + 1) % 3
+    variants = [st.GOAL_VARIANTS + 100 * g for g in (own, other)]
+    st.record(CONTROL, [0, *variants], str(tmp_path), SIM, workers=1)
+    manifest = storage.load_manifest(str(tmp_path), CONTROL)
+    rows = [manifest["episodes"][str(e)] for e in (0, *variants)]
+    assert [r.get("goal") for r in rows] == [None, own, other] and {r["seed"] for r in rows} == {0}
+    files = [storage.read_episode(storage.episode_path(str(tmp_path), CONTROL, e, r))
+             for e, r in zip((0, *variants), rows)]
+    assert np.array_equal(files[1]["action_calls"], files[0]["action_calls"])
+    assert not np.array_equal(files[2]["action_calls"], files[0]["action_calls"])
+    assert files[2]["attrs"]["goal"] == other and "goal" not in files[0]["attrs"]
+    for name in files[0]["images"]:
+        assert np.array_equal(files[2]["images"][name][0], files[0]["images"][name][0]), name
+    data = ev.TaskData.load(str(tmp_path), CONTROL)
+    with pytest.raises(ValueError, match="goal variants train only"):
+        data.seeds([variants[1]], "cpu")
 
 
 def test_seven_tasks_records_carry_no_outcome(tmp_path):
@@ -166,6 +190,27 @@ def test_vision_condition_refuses_a_tactile_checkpoint_and_vice_versa(tmp_path):
     os.replace(vision_path, touch_path)
     with pytest.raises(ValueError, match="needs the tactile ones"):
         ev.check_checkpoint(touch_path, "act", "put_shelf", "smoke", sim, manifest)
+
+
+def test_afm_every_goal_trains_the_afm_stage_on_every_goal_of_the_baselines_scenes(tmp_path):
+    every = train.override(train.PRESETS["smoke"], ["afm_every_goal=true"])
+    data, runs = str(tmp_path / "data"), str(tmp_path / "runs")
+    variants = [st.GOAL_VARIANTS + 100 * g for g in range(3)]
+    assert train.goal_variants(CONTROL, [0]) == variants
+    st.record(CONTROL, [0, *variants], data, train.sim_config(every), workers=1)
+    base = train.train("act", CONTROL, every, data, runs, steps=1, episodes=[0], log=lambda *_: None)
+    assert train.load_checkpoint(base)["data"]["train_episodes"] == [0]            # the baseline: the scene's own goal
+    final = train.train("ifm", CONTROL, every, data, runs, steps=1, episodes=[0], log=lambda *_: None)
+    ckpt = train.load_checkpoint(final)
+    manifest = storage.load_manifest(data, CONTROL)
+    assert ckpt["data"] == {"train_episodes": variants, "demos_sha256": train.demos_digest(manifest, variants)}
+    assert ckpt["baseline_sha256"] == storage.file_sha256(base)
+    assert "afm_every_goal" in train.deviations(every) and "afm_every_goal" in train.WHY
+    plain = train.PRESETS["smoke"]                               # its final.pt was trained on other demos
+    assert not train.already_trained(train.run_paths(runs, plain, CONTROL, train.stage(plain, "ifm", 1)),
+                                     train.stage(plain, "ifm", 1), CONTROL, plain, [0])
+    with pytest.raises(ValueError, match="only a positive control"):
+        train.goal_variants("put_shelf", [0])
 
 
 # ---------------------------------------------------------------------------

@@ -102,7 +102,8 @@ class TaskData:
         forced = [e for e, row in rows.items() if "goal" in row]
         if forced:
             raise ValueError(f"episode(s) {compact(forced)} of {self.task}: goal variants train only "
-                             "(sim_tasks.episode_reset); a rollout's goal is drawn from its seed, so evaluate 50-99")
+                             "(sim_tasks.episode_reset); a rollout's goal is drawn from its seed: evaluate with "
+                             "--split eval or --episodes 50-99")
         return {e: int(row["seed"]) for e, row in rows.items()}
 
     def check_sim(self, sim: sim_tasks.SimConfig) -> None:
@@ -566,6 +567,10 @@ def plan_future(condition: str, data: TaskData, episodes: Sequence[int], train_e
     if base not in ORACLE_CONDITIONS:
         return {e: None for e in episodes}
     if provider == "retrieval":
+        if any("goal" in data.manifest["episodes"][str(e)] for e in train_episodes):
+            raise ValueError(f"--providers retrieval: this {data.task} checkpoint trained on goal variants "
+                             "(afm_every_goal), whose scenes share their first frame, so nearest-first-frame "
+                             "retrieval cannot choose between them; evaluate it without retrieval")
         library = [(e, data.manifest["episodes"][str(e)]["seed"]) for e in train_episodes]
         return {e: {"provider": provider, "library": library} for e in episodes}
     if provider in ("oracle", "tactile-shift", TOUCH_BLIND):

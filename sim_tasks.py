@@ -297,7 +297,8 @@ class Env:
     def reset(self, seed: int, render: bool = True, goal: int | None = None) -> dict:
         """The world of `seed`; `goal` forces a positive control's goal (its scene stays the seed's)."""
         if goal is not None and not 0 <= goal < getattr(self.task, "n_compartments", 0):
-            raise ValueError(f"goal={goal}: task {self.task.name!r} has no such goal to force")
+            raise ValueError(f"goal={goal}: task {self.task.name!r} has no such goal to force (a positive "
+                             f"control's goals are 0..{getattr(self.task, 'n_compartments', 0) - 1})")
         c = self.client
         p.resetSimulation(physicsClientId=c)
         p.setPhysicsEngineParameter(fixedTimeStep=1.0 / self.sim.physics_hz, physicsClientId=c)
@@ -1621,7 +1622,8 @@ def record_episode(task: str, episode: int, out_dir: str, sim: SimConfig, max_at
             first_try = attempt == 0
             path = storage.episode_path(out_dir, task, episode)
             write_episode(path, ep, episode, sim, env.task)
-            row.update(seed=ep.seed, **({} if goal is None else {"goal": goal}), frames=len(ep.qpos), calls=len(ep.action_calls), success=True, verified=True,
+            forced = {} if goal is None else {"goal": goal}
+            row.update(seed=ep.seed, **forced, frames=len(ep.qpos), calls=len(ep.action_calls), success=True, verified=True,
                        sha256=storage.file_sha256(path), file=os.path.basename(path))
             break
     return {"episode": episode, "row": row, "first_try": first_try, "seconds": time.perf_counter() - t0}
@@ -1753,7 +1755,8 @@ def parse_episodes(text: str) -> list[int]:
 def write_gif(task: str, episode: int, path: str, sim: SimConfig) -> Episode:
     """Animated GIF of the expert: head camera beside the two tactile views, one frame per stored frame."""
     with make_env(task, sim) as env:
-        ep = run_expert(env, episode_seed(episode, 0), render=True)
+        seed, goal = episode_reset(task, episode, 0)
+        ep = run_expert(env, seed, render=True, goal=goal)
     h = ep.images["cam_high"].shape[1]
 
     def tile(t: int) -> Image.Image:

@@ -224,6 +224,19 @@ def goal_variants(task: str, episodes) -> list[int]:
     return [sim_tasks.GOAL_VARIANTS + 100 * g + int(e) for g in goals for e in episodes]
 
 
+def variants_digest(data_dir: str, task: str, scenes: list[int], variants: list[int]) -> str:
+    """afm_every_goal: the `demos_digest` of the scenes the baseline trained on, once every goal variant is
+    checked to be its scene (a variant recorded on a retry starts from another seed: another scene)."""
+    manifest = storage.load_manifest(data_dir, task)
+    rows = manifest["episodes"]
+    moved = [v for v in variants if rows[str(v)]["seed"] != rows[str((v - sim_tasks.GOAL_VARIANTS) % 100)]["seed"]]
+    if moved:
+        raise ValueError(f"{storage.manifest_path(data_dir, task)}: goal variant(s) {moved} were recorded from "
+                         "another seed than their scene (an expert retry); delete them and record again, or "
+                         "leave afm_every_goal off")
+    return demos_digest(manifest, scenes)
+
+
 def demos_digest(manifest: dict, episodes) -> str:
     """sha256 over the (episode, file sha256) rows of `episodes`: the demos a checkpoint was trained on.
 
@@ -670,7 +683,7 @@ def train(arm: str, task: str, preset: Preset, data_dir: str, runs: str, seed: i
         log(f"[{arm} {task}] {run.final} is already trained to step {st.steps}: nothing to resume")
         return run.final
     demos, demos_sha = load_demos(data_dir, task, episodes, preset)
-    baseline_demos = demos_sha if episodes == scenes else demos_digest(storage.load_manifest(data_dir, task), scenes)
+    baseline_demos = demos_sha if episodes == scenes else variants_digest(data_dir, task, scenes, episodes)
     torch.manual_seed(seed)
     model, norm = build_policy(st, task, preset, run, baseline_demos, norm_stats(demos))
     dd = init_dist() if not dist.is_initialized() else Dist(dist.get_rank(), dist.get_world_size())

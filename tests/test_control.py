@@ -19,6 +19,7 @@ import storage
 import tactile
 import train
 from report import RolloutResult, append_result, results_path, tally
+from tools import future_spread
 
 CONTROL = "put_shelf_choice"
 SIM = st.SimConfig(image_size=(32, 32), tactile=(32, 32))
@@ -105,14 +106,19 @@ def test_goal_variants_demonstrate_one_scene_with_every_goal(tmp_path):
     assert [r.get("goal") for r in rows] == [None, own, other] and {r["seed"] for r in rows} == {0}
     files = [storage.read_episode(storage.episode_path(str(tmp_path), CONTROL, e, r))
              for e, r in zip((0, *variants), rows)]
-    assert np.array_equal(files[1]["action_calls"], files[0]["action_calls"])
+    for key in ("action_calls", "qpos"):
+        assert np.array_equal(files[1][key], files[0][key]), key
+    assert all(np.array_equal(files[1]["images"][n], files[0]["images"][n]) for n in files[0]["images"])
     assert not np.array_equal(files[2]["action_calls"], files[0]["action_calls"])
     assert files[2]["attrs"]["goal"] == other and "goal" not in files[0]["attrs"]
     for name in files[0]["images"]:
         assert np.array_equal(files[2]["images"][name][0], files[0]["images"][name][0]), name
+    assert future_spread.goals_of(CONTROL, rows) == [own, own, other]      # the diagnostics read a forced goal
     data = ev.TaskData.load(str(tmp_path), CONTROL)
     with pytest.raises(ValueError, match="goal variants train only"):
         data.seeds([variants[1]], "cpu")
+    with pytest.raises(ValueError, match="retrieval cannot choose"):
+        ev.plan_future("oracle@retrieval", data, [0], variants, ev.EvalConfig(results=str(tmp_path / "results")))
 
 
 def test_seven_tasks_records_carry_no_outcome(tmp_path):
@@ -206,11 +212,17 @@ def test_afm_every_goal_trains_the_afm_stage_on_every_goal_of_the_baselines_scen
     assert ckpt["data"] == {"train_episodes": variants, "demos_sha256": train.demos_digest(manifest, variants)}
     assert ckpt["baseline_sha256"] == storage.file_sha256(base)
     assert "afm_every_goal" in train.deviations(every) and "afm_every_goal" in train.WHY
+    ifm = train.stage(every, "ifm", 1)
+    assert train.already_trained(train.run_paths(runs, every, CONTROL, ifm), ifm, CONTROL, every, variants)
     plain = train.PRESETS["smoke"]                               # its final.pt was trained on other demos
     assert not train.already_trained(train.run_paths(runs, plain, CONTROL, train.stage(plain, "ifm", 1)),
                                      train.stage(plain, "ifm", 1), CONTROL, plain, [0])
     with pytest.raises(ValueError, match="only a positive control"):
         train.goal_variants("put_shelf", [0])
+    manifest["episodes"][str(variants[1])]["seed"] = st.episode_seed(0, 1)   # as if recorded on a retry
+    storage.write_manifest(data, manifest)
+    with pytest.raises(ValueError, match=r"variant\(s\) \[1100\] were recorded from another seed"):
+        train.variants_digest(data, CONTROL, [0], variants)
 
 
 # ---------------------------------------------------------------------------

@@ -115,7 +115,7 @@ def main(argv: list[str] | None = None) -> int:
         episodes = sim_tasks.parse_episodes(args.episodes)
         demos, _ = train.load_demos(args.data, args.task, episodes, preset)
         manifest = storage.load_manifest(args.data, args.task)
-        goals = goals_of(args.task, [manifest["episodes"][str(e)]["seed"] for e in episodes])
+        goals = goals_of(args.task, [manifest["episodes"][str(e)] for e in episodes])
         cached = cached_inputs(policy, demos)
         rows = {f"{args.arm}, own future": sample_losses(policy, demos, norm, cached, None, args.every)}
         for same, name in ((True, "same goal"), (False, "another goal")) if goals else ((False, "next demo"),):

@@ -46,15 +46,16 @@ def spread(features: list[np.ndarray], pairs: list[tuple[int, int]]) -> np.ndarr
     return dist / np.linalg.norm(X, axis=-1).mean(axis=0)
 
 
-def goals_of(task: str, seeds: list[int]) -> list[int] | None:
-    """The hidden goal of each reset seed for a task whose records carry one (a positive control), else None."""
+def goals_of(task: str, rows: list[dict]) -> list[int] | None:
+    """The hidden goal of each demo (its manifest row: the reset seed, and a goal variant's forced goal) for a
+    task whose records carry one (a positive control), else None."""
     with sim_tasks.make_env(task) as env:
-        env.reset(seeds[0], render=False)
+        env.reset(rows[0]["seed"], render=False, goal=rows[0].get("goal"))
         if (env.task.outcome(env) or {}).get("goal") is None:
             return None
         goals = []
-        for seed in seeds:
-            env.reset(seed, render=False)
+        for row in rows:
+            env.reset(row["seed"], render=False, goal=row.get("goal"))
             goals.append(env.task.outcome(env)["goal"])
     return goals
 
@@ -89,7 +90,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {err}", file=sys.stderr)
         return 2
     pairs = list(itertools.combinations(range(len(rows)), 2))
-    goals = goals_of(args.task, [manifest["episodes"][str(e)]["seed"] for e in episodes])
+    goals = goals_of(args.task, [manifest["episodes"][str(e)] for e in episodes])
     if goals and len(set(goals)) in (1, len(goals)):        # no pair of different goals, or none of the same one
         goals = None
     print(f"future_spread: {args.task}, {path}, {len(rows)} demos ({args.episodes}), {args.phases} phases 0..1")

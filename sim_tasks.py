@@ -296,9 +296,10 @@ class Env:
     # -- lifecycle
     def reset(self, seed: int, render: bool = True, goal: int | None = None) -> dict:
         """The world of `seed`; `goal` forces a positive control's goal (its scene stays the seed's)."""
-        if goal is not None and not 0 <= goal < getattr(self.task, "n_compartments", 0):
+        goals = getattr(self.task, "n_compartments", 0)      # a positive control's; the seven tasks have none
+        if goal is not None and not 0 <= goal < goals:
             raise ValueError(f"goal={goal}: task {self.task.name!r} has no such goal to force (a positive "
-                             f"control's goals are 0..{getattr(self.task, 'n_compartments', 0) - 1})")
+                             f"control's goals are 0..{goals - 1})")
         c = self.client
         p.resetSimulation(physicsClientId=c)
         p.setPhysicsEngineParameter(fixedTimeStep=1.0 / self.sim.physics_hz, physicsClientId=c)
@@ -1563,6 +1564,19 @@ def episode_seed(episode: int, attempt: int) -> int:
 GOAL_VARIANTS = 1000   # a positive control's episode 1000 + 100 g + i: its scene i with the goal forced to g
 
 
+def goal_variant(scene: int, goal: int) -> int:
+    """The episode that demonstrates a positive control's scene `scene` (0-99) with its goal forced to `goal`."""
+    if not 0 <= scene < 100:
+        raise ValueError(f"scene {scene}: goal variants exist for a control's scenes 0-99")
+    return GOAL_VARIANTS + 100 * goal + scene
+
+
+def variant_scene(episode: int) -> tuple[int, int]:
+    """(scene, forced goal) of a goal-variant episode: `goal_variant` inverted."""
+    goal, scene = divmod(episode - GOAL_VARIANTS, 100)
+    return scene, goal
+
+
 def episode_reset(task: str, episode: int, attempt: int) -> tuple[int, int | None]:
     """(reset seed, forced goal) of an episode's attempt.
 
@@ -1573,7 +1587,7 @@ def episode_reset(task: str, episode: int, attempt: int) -> tuple[int, int | Non
     """
     if task not in CONTROLS or episode < GOAL_VARIANTS:
         return episode_seed(episode, attempt), None
-    goal, scene = divmod(episode - GOAL_VARIANTS, 100)
+    scene, goal = variant_scene(episode)
     if goal >= CONTROLS[task].n_compartments:
         raise ValueError(f"episode {episode} of {task}: goal variants are {GOAL_VARIANTS} + 100 g + i with "
                          f"g < {CONTROLS[task].n_compartments} compartments and scene i < 100")
@@ -1623,8 +1637,8 @@ def record_episode(task: str, episode: int, out_dir: str, sim: SimConfig, max_at
             path = storage.episode_path(out_dir, task, episode)
             write_episode(path, ep, episode, sim, env.task)
             forced = {} if goal is None else {"goal": goal}
-            row.update(seed=ep.seed, **forced, frames=len(ep.qpos), calls=len(ep.action_calls), success=True, verified=True,
-                       sha256=storage.file_sha256(path), file=os.path.basename(path))
+            row.update(seed=ep.seed, **forced, frames=len(ep.qpos), calls=len(ep.action_calls), success=True,
+                       verified=True, sha256=storage.file_sha256(path), file=os.path.basename(path))
             break
     return {"episode": episode, "row": row, "first_try": first_try, "seconds": time.perf_counter() - t0}
 

@@ -221,7 +221,7 @@ def goal_variants(task: str, episodes) -> list[int]:
         raise ValueError(f"--set afm_every_goal=true: --task {task} has one goal per scene; only a positive "
                          f"control ({', '.join(sim_tasks.CONTROLS)}) has goals to vary")
     goals = range(sim_tasks.CONTROLS[task].n_compartments)
-    return [sim_tasks.GOAL_VARIANTS + 100 * g + int(e) for g in goals for e in episodes]
+    return [sim_tasks.goal_variant(int(e), g) for g in goals for e in episodes]
 
 
 def variants_digest(data_dir: str, task: str, scenes: list[int], variants: list[int]) -> str:
@@ -229,7 +229,7 @@ def variants_digest(data_dir: str, task: str, scenes: list[int], variants: list[
     checked to be its scene (a variant recorded on a retry starts from another seed: another scene)."""
     manifest = storage.load_manifest(data_dir, task)
     rows = manifest["episodes"]
-    moved = [v for v in variants if rows[str(v)]["seed"] != rows[str((v - sim_tasks.GOAL_VARIANTS) % 100)]["seed"]]
+    moved = [v for v in variants if rows[str(v)]["seed"] != rows[str(sim_tasks.variant_scene(v)[0])]["seed"]]
     if moved:
         raise ValueError(f"{storage.manifest_path(data_dir, task)}: goal variant(s) {moved} were recorded from "
                          "another seed than their scene (an expert retry); delete them and record again, or "

@@ -226,6 +226,55 @@ def test_batched_rollouts_equal_single_rollouts_bitwise(bench, condition):
         np.testing.assert_array_equal(a.actions, b.actions)
 
 
+def test_each_lockstep_row_is_handed_its_own_demos_eq2_window_at_every_call(bench, monkeypatch):
+    """Three rows of one lockstep batch, paired with demo 50, demo 0, and demo 50 under visual-mismatch
+    (donor 0): at every call p each row is handed Eq. 3's features of its own demo's frames at Eq. 2's
+    tau_ref = min(p // 2, T - 1) and Eq. 1's indices and phases, written out here; under visual-mismatch
+    the donor's camera frames at the same phase and its own tactile frames; never a batch-mate's."""
+    policy, stats = load_policy(bench, "ifm")
+    own, seed = reference(bench, policy, 50)
+    donor, _ = reference(bench, policy, 0)
+    refs = [own, donor, oracle.visual_mismatch(own, donor)]
+    handed: list[list[dict]] = []
+    real = ev.policy_chunks
+    monkeypatch.setattr(ev, "policy_chunks",
+                        lambda pol, obs, st, futures: handed.append(futures) or real(pol, obs, st, futures))
+    envs = [sim_tasks.make_env(TASK, SIM) for _ in refs]
+    try:
+        ev.rollouts(envs, policy, stats, "ifm", [seed] * 3, 8, [ev.EncodedReference.encode(policy, r) for r in refs])
+    finally:
+        for env in envs:
+            env.close()
+
+    def gathered(row: int, name: str, idx: np.ndarray, T: int) -> np.ndarray:
+        """The frames row must see; row 2's cameras: the donor's, resampled to the paired demo's phases."""
+        if row == 2 and name not in oracle.TACTILE_STREAMS:
+            aligned = np.floor(np.linspace(0, donor.n_frames - 1, T) + 0.5).astype(np.int64)
+            return donor.frames[name][aligned[idx]]
+        return (donor if row == 1 else own).frames[name][idx]
+
+    n, names = policy.afm_cfg.n_future, policy.future.encoders.stream_names
+    assert len(handed) == 8 and all(len(futures) == 3 for futures in handed)      # every row in every call
+    for p, futures in enumerate(handed):
+        for row, future in enumerate(futures):
+            demo = donor if row == 1 else own
+            T = demo.n_frames
+            tau_ref = min(p // 2, T - 1)                                          # Eq. 2
+            idx = np.unique(np.floor(np.linspace(tau_ref, T - 1, min(n, T - tau_ref)) + 0.5).astype(np.int64))
+            f, k = future["future_features"], len(idx)
+            assert f["mask"][0].tolist() == [True] * k + [False] * (n - k)
+            np.testing.assert_allclose(f["phase"][0, :k].numpy(), (idx - tau_ref) / max(1, T - 1 - tau_ref))  # Eq. 1
+            with torch.no_grad():
+                direct = policy.future.encode_frames(
+                    {s: act.image_tensor(gathered(row, s, idx, T))[None] for s in names})
+            for s in names:
+                torch.testing.assert_close(f[s][0, :k], direct[s][0], rtol=1e-5, atol=1e-5)
+        assert not torch.equal(futures[0]["future_features"]["cam_high"], futures[1]["future_features"]["cam_high"])
+        assert not torch.equal(futures[0]["future_features"]["cam_high"], futures[2]["future_features"]["cam_high"])
+        for s in oracle.TACTILE_STREAMS:
+            assert torch.equal(futures[0]["future_features"][s], futures[2]["future_features"][s])
+
+
 def test_policy_rows_do_not_depend_on_their_batch_at_cpu_preset_size():
     """At the cpu preset's dimensions, where the transformer's matrix products change their last bits with the
     batch size, each row's chunk is the same bits alone as among eight (the smoke size cannot show this)."""

@@ -235,10 +235,14 @@ def test_each_lockstep_row_is_handed_its_own_demos_eq2_window_at_every_call(benc
     own, seed = reference(bench, policy, 50)
     donor, _ = reference(bench, policy, 0)
     refs = [own, donor, oracle.visual_mismatch(own, donor)]
-    handed: list[list[dict]] = []
+    handed: list[list[dict]] = []                  # per call: what each running row's future memory is given
     real = ev.policy_chunks
-    monkeypatch.setattr(ev, "policy_chunks",
-                        lambda pol, obs, st, futures: handed.append(futures) or real(pol, obs, st, futures))
+
+    def spy(pol: act.ACTPolicy, obs: list[dict], st: dict, futures: list[dict]) -> torch.Tensor:
+        handed.append(futures)
+        return real(pol, obs, st, futures)
+
+    monkeypatch.setattr(ev, "policy_chunks", spy)
     envs = [sim_tasks.make_env(TASK, SIM) for _ in refs]
     try:
         ev.rollouts(envs, policy, stats, "ifm", [seed] * 3, 8, [ev.EncodedReference.encode(policy, r) for r in refs])

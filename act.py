@@ -25,7 +25,7 @@ Three known quirks of the public ACT code, and what this file does:
      ACT's ordering (ChunkAggregator; test_aggregator_hand_worked).
 
 Weights start random here (no downloads): ACTConfig.camera_weights / tactile_weights take a
-local torchvision resnet18 state_dict file when one is available.
+local torchvision resnet18 state_dict file (tactile_pretrain.py makes a tactile one from contacts).
 """
 from __future__ import annotations
 
@@ -67,7 +67,8 @@ class ACTConfig:
     cameras: tuple[str, ...] = ("cam_high",)            # ('cam_high', 'cam_wrist') for insert_tube, lift_can
     tactile: tuple[str, ...] = ("tac_left", "tac_right")  # first = L, second = R in the AFM family
     camera_weights: str | None = None   # torchvision resnet18 state_dict read when a baseline is built; None = random
-    tactile_weights: str | None = None  # UniVTAC uses tactile-reconstruction weights; we have none: random
+    tactile_weights: str | None = None  # a resnet18 state_dict read when a baseline is built (UniVTAC pretrains
+                                        # on contacts: tactile_pretrain.py makes ours); None = random
     backbone_norm: str = "frozen_bn"    # ResNet-18 normalisation: ACT's FrozenBatchNorm2d, or "group" (GroupNorm)
     camera_stride: int = 32             # camera trunk output stride: 32 = ResNet-18 (2x2 tokens at 64x64), 16 = 4x4
     tactile_stride: int = 32            # 32 = ResNet-18, pooled: ONE token per pad (UniVTAC); 16 = a token per cell
@@ -152,18 +153,41 @@ def resnet18_trunk(weights: str | None, norm: str = "frozen_bn", stride: int = 3
     if stride == 16:
         net.layer4[0].conv1.stride = net.layer4[0].downsample[0].stride = (1, 1)
     if weights is not None:
-        if not os.path.isfile(weights):
-            raise FileNotFoundError(f"backbone weights file {weights!r} not found: give a torchvision resnet18 "
-                                    "state_dict (.pth) or None for random weights")
-        stats = ("running_mean", "running_var", "num_batches_tracked") if norm == "group" else ()
-        state = {k: v for k, v in torch.load(weights, map_location="cpu", weights_only=True).items()
-                 if not k.startswith("fc.") and not k.endswith(stats)}
-        missing, unexpected = net.load_state_dict(state, strict=False)
-        missing = [k for k in missing if not k.startswith("fc.")]
-        if missing or unexpected:
-            raise ValueError(f"{weights!r} is not a resnet18 state_dict (missing {missing[:3]}, "
-                             f"unexpected {unexpected[:3]})")
+        net.load_state_dict(backbone_state(weights, norm), strict=False)   # fc stays random: it is dropped below
     return nn.Sequential(OrderedDict(list(net.named_children())[:-2]))   # drop avgpool, fc
+
+
+def backbone_state(weights: str, norm: str = "frozen_bn") -> dict[str, Tensor]:
+    """The trunk's tensors from a torchvision resnet18 state_dict file (its fc, and for GroupNorm its batch-norm
+    statistics, left out), refused with the reason when the file is missing, unreadable or not a resnet18's.
+    Called when a baseline is built, and by train.py before any demo is recorded or step trained."""
+    if not os.path.isfile(weights):
+        raise FileNotFoundError(f"backbone weights file {weights!r} not found: give a torchvision resnet18 "
+                                "state_dict (.pth) or None for random weights")
+    try:
+        state = torch.load(weights, map_location="cpu", weights_only=True)
+    except Exception as err:   # torch raises pickle, zip and runtime errors alike for a foreign file
+        raise ValueError(f"{weights!r} is not a torch state_dict file ({str(err).splitlines()[0]})") from None
+    if not isinstance(state, dict):
+        raise ValueError(f"{weights!r} holds a {type(state).__name__}, not a resnet18 state_dict")
+    stats = ("running_mean", "running_var", "num_batches_tracked") if norm == "group" else ("num_batches_tracked",)
+    state = {k: v for k, v in state.items() if not k.startswith("fc.") and not k.endswith(stats)}
+    ref = {k: v.shape for k, v in torchvision.models.resnet18(weights=None, norm_layer=BACKBONE_NORMS[norm])
+           .state_dict().items() if not k.startswith("fc.") and not k.endswith(stats)}
+    missing = [k for k in ref if k not in state]
+    unexpected = [k for k in state if k not in ref]
+    shapes = [k for k in ref if k in state and tuple(state[k].shape) != tuple(ref[k])]
+    if missing or unexpected or shapes:
+        raise ValueError(f"{weights!r} is not a resnet18 state_dict (missing {missing[:3]}, unexpected "
+                         f"{unexpected[:3]}, other shapes {shapes[:3]})")
+    return state
+
+
+def check_weights_files(cfg: "ACTConfig") -> None:
+    """Refuse a missing or foreign camera_weights / tactile_weights file now, before anything is built."""
+    for path in (cfg.camera_weights, cfg.tactile_weights):
+        if path is not None:
+            backbone_state(path, cfg.backbone_norm)
 
 
 class ImageNorm(nn.Module):
@@ -335,13 +359,16 @@ class ACTPolicy(nn.Module):
     plus 'phase' (B, N) and 'mask' (B, N) bool. Output 'a_hat' (B, chunk, 8) normalised.
     """
 
-    def __init__(self, cfg: ACTConfig, arm: str = "act", afm_cfg: AFMConfig | None = None):
+    def __init__(self, cfg: ACTConfig, arm: str = "act", afm_cfg: AFMConfig | None = None,
+                 read_weights: bool = True):
         super().__init__()
         if arm not in ARMS:
             raise ValueError(f"unknown arm {arm!r}: use one of {', '.join(ARMS)}")
         self.cfg, self.arm = cfg, arm
         d = cfg.hidden_dim
-        build_weights = arm == "act"     # the AFM family gets its encoders from the baseline, not from a file
+        # a new baseline reads cfg's weights files; the AFM family gets its encoders from the baseline, and a
+        # policy rebuilt from a checkpoint (read_weights=False) from the checkpoint, so neither needs the files
+        build_weights = arm == "act" and read_weights
         self.current_cams = nn.ModuleDict(
             {n: CameraEncoder(d, cfg.camera_weights if build_weights else None, cfg.backbone_norm, cfg.camera_stride)
              for n in cfg.cameras})

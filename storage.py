@@ -177,3 +177,27 @@ def read_episode(path: str, streams: Sequence[str] | None = None, arrays: bool =
         raise ValueError(f"{path}: unreadable or truncated episode HDF5 ({str(err).splitlines()[0]}); "
                          "delete it and re-record the demo") from None
     return out
+
+
+# ----------------------------------------------------------------------------- plain array files
+
+def write_arrays(path: str, arrays: dict[str, np.ndarray], attrs: dict) -> None:
+    """A flat HDF5 file of named arrays (gzip-4) and attributes, atomic and without timestamps: the same arrays
+    give the same bytes (tactile_pretrain.py's contact shards)."""
+    def write(tmp: str) -> None:
+        with _untimed_hdf5(tmp) as f:
+            for name, data in arrays.items():
+                f.create_dataset(name, data=data, compression="gzip", compression_opts=4, track_times=False)
+            for k, v in attrs.items():
+                f.attrs[k] = v
+    atomic_write(path, write)
+
+
+def read_arrays(path: str) -> dict[str, np.ndarray]:
+    """Every array of a `write_arrays` file; a one-line error for a missing or unreadable one."""
+    try:
+        with h5py.File(path, "r") as f:
+            return {name: f[name][()] for name in f}
+    except (OSError, KeyError) as err:
+        raise ValueError(f"{path}: unreadable or truncated HDF5 ({str(err).splitlines()[0]}); delete it and "
+                         "make it again") from None

@@ -170,6 +170,8 @@ WHY = {  # printed beside each deviation when a run starts; the measurements beh
                      "encoders are frozen and cached)",
     "baseline_preset": "re-runs only the AFM stage, from that preset's baseline checkpoint",
     "act.tactile": "vision-only ACT (UniVTAC's Table I ablation): no tactile stream is read",
+    "act.tactile_weights": "the paper's baseline uses UniVTAC's pretrained tactile encoder, whose weights we do not "
+                           "have: these come from our own contacts (tactile_pretrain.py; reports/tactile_pretrain/)",
     "act.tactile_stride": "a probe of what touch can give: a token per cell of each pad's grid, not one pooled "
                           "token (baseline only)",
     "afm.gate_init": "a recipe trial: slots visible from the first step (the paper's gates start at 0)",
@@ -517,13 +519,17 @@ def save_checkpoint(obj: dict, path: str) -> None:
 def checkpoint_meta(arm: str, task: str, preset: Preset, step: int, model: act.ACTPolicy, norm: dict,
                     demos_sha: str, episodes, baseline_sha: str | None, seed: int = 0) -> dict:
     """What every checkpoint carries so evaluate.py can refuse a mismatched one (and, for the AFM
-    family, the sha256 of the baseline checkpoint it was initialised from)."""
+    family, the sha256 of the baseline checkpoint it was initialised from; for a baseline built from
+    weights files, theirs)."""
     return {"arm": arm, "task": task, "preset": preset.name, "preset_config": dataclasses.asdict(preset),
             "act_config": dataclasses.asdict(model.cfg),
             "afm_config": dataclasses.asdict(model.afm_cfg) if model.afm_cfg else None,
             "step": step, "norm": {k: v.tolist() for k, v in norm.items()},
             "data": {"demos_sha256": demos_sha, "train_episodes": [int(e) for e in episodes]},
-            "baseline_sha256": baseline_sha, "seed": seed, "code_version": code_version()}
+            "baseline_sha256": baseline_sha, "seed": seed, "code_version": code_version(),
+            "weights_sha256": {path: storage.file_sha256(path) for path in (model.cfg.camera_weights,
+                                                                           model.cfg.tactile_weights)
+                               if path and arm == "act"}}
 
 
 def load_checkpoint(path: str, arm: str | None = None, task: str | None = None, preset: str | None = None) -> dict:
@@ -545,7 +551,7 @@ def policy_from_checkpoint(ckpt: dict) -> act.ACTPolicy:
     """Rebuild the policy a checkpoint was trained as and load its weights."""
     cfg = act.ACTConfig(**ckpt["act_config"])
     afm_cfg = afm.AFMConfig(**ckpt["afm_config"]) if ckpt["afm_config"] else None
-    model = act.ACTPolicy(cfg, ckpt["arm"], afm_cfg)
+    model = act.ACTPolicy(cfg, ckpt["arm"], afm_cfg, read_weights=False)   # every weight comes from ckpt
     model.load_state_dict(ckpt["model"])
     return model
 
@@ -910,14 +916,22 @@ def override(preset: Preset, assignments: list[str]) -> Preset:
         qualified = [n for n in names if n == name or n.split(".")[-1] == name and "." in n and "." not in name]
         if not eq or len(qualified) != 1:
             raise ValueError(f"--set {item!r}: expected FIELD=VALUE with FIELD one of {', '.join(names)}")
-        try:
-            value = json.loads(text)
-        except json.JSONDecodeError:
-            value = text
+        value = field_value(text)
         config, _, field_name = qualified[0].rpartition(".")
         changes[config][field_name] = tuple(value) if isinstance(value, list) else value
     nested = {n: dataclasses.replace(getattr(preset, n), **changes[n]) for n in NESTED if changes[n]}
     return dataclasses.replace(preset, **changes[""], **nested)
+
+
+def field_value(text: str):
+    """A --set VALUE: JSON where it parses (1e-4, true, [], ["tac_left"]), a bracketed list of bare words
+    ([tac_left, tac_right]) as those strings, anything else as the string itself."""
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError:
+        if text.startswith("[") and text.endswith("]"):
+            return [word.strip() for word in text[1:-1].split(",") if word.strip()]
+        return text
 
 
 def run_task(args: argparse.Namespace, preset: Preset, task: str, arms: tuple[str, ...]) -> None:
@@ -959,9 +973,12 @@ def main(argv=None) -> int:
 def run(args: argparse.Namespace) -> None:
     preset = override(PRESETS[args.preset], args.set)
     preset.validate()
+    act.check_weights_files(preset.act)      # a missing weights file is refused before any demo is recorded
     keep_freed_memory()
     if args.steps is not None and args.steps < 1:
         raise ValueError(f"--steps {args.steps}: must be >= 1")
+    if args.seed < 0:
+        raise ValueError(f"--seed {args.seed}: must be >= 0")
     if args.workers < 1:
         raise ValueError(f"--workers {args.workers}: need at least 1 recorder process")
     if int(os.environ.get("RANK", "0")) == 0:

@@ -38,6 +38,8 @@ from tqdm import tqdm
 
 import act
 import oracle
+import record_demos
+import sim_env
 import sim_tasks
 import storage
 import tactile
@@ -102,11 +104,11 @@ class TaskData:
         forced = [e for e, row in rows.items() if "goal" in row]
         if forced:
             raise ValueError(f"episode(s) {compact(forced)} of {self.task}: goal variants train only "
-                             "(sim_tasks.episode_reset); a rollout's goal is drawn from its seed: evaluate with "
+                             "(record_demos.episode_reset); a rollout's goal is drawn from its seed: evaluate with "
                              "--split eval or --episodes 50-99")
         return {e: int(row["seed"]) for e, row in rows.items()}
 
-    def check_sim(self, sim: sim_tasks.SimConfig) -> None:
+    def check_sim(self, sim: sim_env.SimConfig) -> None:
         """The demos must have been recorded with the SimConfig and predicate the rollouts use: a checkpoint
         trained on one configuration is never evaluated on another."""
         predicate = sim_tasks.get_task(self.task).predicate_version
@@ -185,7 +187,7 @@ def checkpoint_path(runs: str, preset: str, task: str, condition: str, seed: int
                                       0 if arm == "act" else seed), "final.pt")
 
 
-def check_checkpoint(path: str, condition: str, task: str, preset: str, sim: sim_tasks.SimConfig,
+def check_checkpoint(path: str, condition: str, task: str, preset: str, sim: sim_env.SimConfig,
                      manifest: dict, seed: int = 0) -> dict:
     """The checkpoint the paper names for `condition` (Sec. IV-C), refused (one line) unless it is
     of that arm, task, preset and AFM-stage seed, trained on these demos, for these image sizes and cameras,
@@ -289,7 +291,7 @@ class Trace:
     outcome: dict | None = None                # Task.outcome at the end (positive controls only)
 
 
-def rollouts(envs: Sequence[sim_tasks.Env], policy: act.ACTPolicy, stats: dict, condition: str,
+def rollouts(envs: Sequence[sim_env.Env], policy: act.ACTPolicy, stats: dict, condition: str,
              seeds: Sequence[int], horizon: int, references: Sequence[EncodedReference | None] | None = None,
              capture: Sequence[bool] | None = None) -> list[Trace]:
     """Reset env i to seeds[i], then step all in lockstep, one batched policy call per control step, each
@@ -330,7 +332,7 @@ def rollouts(envs: Sequence[sim_tasks.Env], policy: act.ACTPolicy, stats: dict, 
             for env, a, f in zip(envs, actions, frames)]
 
 
-def touch_blind(obs: dict, env: sim_tasks.Env) -> dict:
+def touch_blind(obs: dict, env: sim_env.Env) -> dict:
     """The observation with each current tactile image replaced by its sensor's no-contact image (a fixed image
     per sensor and configuration, never the episode's own frame); cameras and qpos are the same objects."""
     cfg = env.sim.tactile_config()
@@ -338,7 +340,7 @@ def touch_blind(obs: dict, env: sim_tasks.Env) -> dict:
     return {**obs, "images": {**obs["images"], **blank}}
 
 
-def rollout(env: sim_tasks.Env, policy: act.ACTPolicy, stats: dict, condition: str, seed: int, horizon: int,
+def rollout(env: sim_env.Env, policy: act.ACTPolicy, stats: dict, condition: str, seed: int, horizon: int,
             reference: EncodedReference | None = None, capture: bool = False) -> Trace:
     """One episode: `rollouts` with a batch of one (the same actions as inside any batch)."""
     return rollouts([env], policy, stats, condition, [seed], horizon, [reference], [capture])[0]
@@ -456,10 +458,10 @@ def worker_policy(path: str, sha: str) -> tuple[act.ACTPolicy, dict]:
     return policy, stats
 
 
-def worker_envs(task: str, sim: dict, count: int) -> list[sim_tasks.Env]:
+def worker_envs(task: str, sim: dict, count: int) -> list[sim_env.Env]:
     """`count` simulators of `task`, kept by the worker for its next group."""
     envs = _WORKER["envs"].setdefault(task, [])
-    envs += [sim_tasks.make_env(task, sim_tasks.SimConfig.from_dict(sim)) for _ in range(count - len(envs))]
+    envs += [sim_tasks.make_env(task, sim_env.SimConfig.from_dict(sim)) for _ in range(count - len(envs))]
     return envs[:count]
 
 
@@ -479,7 +481,7 @@ def retrieval_library(job: Job, policy: act.ACTPolicy, load) -> dict[int, np.nda
     return _WORKER["library"][key]
 
 
-def provide(job: Job, policy: act.ACTPolicy, env: sim_tasks.Env) -> tuple[oracle.ReferenceTrajectory, dict]:
+def provide(job: Job, policy: act.ACTPolicy, env: sim_env.Env) -> tuple[oracle.ReferenceTrajectory, dict]:
     """The future of one rollout by its provider (oracle.py), and the record of what it was.
 
     Only `retrieval` looks at the environment: it resets to the episode's seed
@@ -803,12 +805,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         tasks = parse_tasks(args.task or "put_shelf")
         for task in tasks:
             sim_tasks.get_task(task)   # tasks the simulator does not build yet are refused before any work
-        dwell = max(sim_tasks.get_task(t).dwell_calls(sim_tasks.SimConfig().control_hz) for t in tasks)
+        dwell = max(sim_tasks.get_task(t).dwell_calls(sim_env.SimConfig().control_hz) for t in tasks)
         if args.max_calls is not None and args.max_calls < dwell:
             raise ValueError(f"--max-calls {args.max_calls}: a success must persist {dwell} calls, so no rollout "
                              f"could succeed; use at least {dwell}")
         if args.fig2:
-            episode = (sim_tasks.parse_episodes(args.episodes) if args.episodes
+            episode = (record_demos.parse_episodes(args.episodes) if args.episodes
                        else list(train.split_episodes(tasks[0])["eval"]))[0]
             write_reference_strip(args.fig2, args.data, tasks[0], episode, args.preset)
             print(f"wrote {args.fig2} ({tasks[0]}, episode {episode})")
@@ -823,7 +825,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         conditions = with_providers(parse_conditions(args.conditions), args.providers)
         if args.touch_blind:
             conditions = without_touch(conditions)
-        episodes = sim_tasks.parse_episodes(args.episodes) if args.episodes else None
+        episodes = record_demos.parse_episodes(args.episodes) if args.episodes else None
         if args.bench:
             bench(tasks, conditions,
                   episodes or list(train.split_episodes(tasks[0])[args.split])[:8], cfg)

@@ -1,6 +1,6 @@
 """On-disk formats, defined once: the demo files and their manifest (README: "Demos"), atomic writes.
 
-The recorder (`sim_tasks.py`), the oracle, training and evaluation read and
+The recorder (`record_demos.py`), the oracle, training and evaluation read and
 write demos only through this module:
 
     DATA/<task>/manifest.json       {"task", "predicate_version", "sim_config", "episodes": {"<e>": row}}

@@ -20,7 +20,7 @@ so a demo replays bitwise identically whether or not it is rendered.
 `python -m tools.tactile_images --bench | --calibrate | --gallery out.png`
 prints the speed, the depth-vs-physics agreement table, or writes the labelled
 gallery (`main` here, given the robot rig by its caller: this module never
-imports sim_tasks, which imports it).
+imports sim_env, which imports it).
 """
 from __future__ import annotations
 
@@ -467,7 +467,7 @@ def contact_depth(client_id: int, body: int, robot: int, link: int) -> float:
 
 RIG_ARM_POSE = (0.0, -0.3, 0.0, -2.2, 0.0, 2.0, 0.785)   # hand pointing down over the table, fingers along world y
 
-# The gallery, calibration and benchmark need a robot; the robot lives with the scenes (sim_tasks.panda_rig), so
+# The gallery, calibration and benchmark need a robot; the robot lives with the simulator (sim_env.panda_rig), so
 # they take its loader from the caller: rig(client, opening) -> the Panda in RIG_ARM_POSE, fingers `opening` apart.
 Rig = Callable[[int, float], int]
 

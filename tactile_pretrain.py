@@ -48,6 +48,7 @@ from torch import Tensor, nn
 from tqdm import tqdm
 
 import act
+import sim_env
 import storage
 import tactile
 
@@ -93,7 +94,7 @@ class ContactConfig:
     area_offset: float = 0.003     # a flat face's centre within +-3 mm: it covers the whole window
     along: float = 0.02            # a line's centre slides +-2 cm along it (the ends stay out of the window)
     press: tuple[float, float] = (0.0001, 0.0012)   # press depth: first touch to past the gel's saturation
-                                                    # (the expert's 20 N grip presses ~0.65 mm)
+                                                    # (tactile.TactileConfig.gel_max / gel_gain)
     gap: tuple[float, float] = (0.0003, 0.003)      # class none: the probe this far in front of the gel
     shear_fraction: float = 0.5    # this share of contacts slides in the pad plane after onset
     shear: float = 0.0015          # slide up to 1.5 mm (tactile.TactileConfig.shear_max: the gel's stick limit)
@@ -326,9 +327,8 @@ _RIG: ContactRig | None = None   # each worker process's rig, built once by `_st
 
 
 def _start_worker(tactile_cfg: tactile.TactileConfig) -> None:
-    import sim_tasks   # the Panda rig lives with the scenes; imported here, so that importing this module is light
     global _RIG
-    _RIG = ContactRig(sim_tasks.panda_rig, tactile_cfg)
+    _RIG = ContactRig(sim_env.panda_rig, tactile_cfg)
 
 
 def _shard_job(job: tuple[ContactConfig, str, int]) -> tuple[int, dict]:

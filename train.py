@@ -41,6 +41,8 @@ import torch.distributed as dist
 import act
 import afm
 import oracle
+import record_demos
+import sim_env
 import sim_tasks
 import storage
 from speedups import conv_weights_in_run_layout, keep_freed_memory, machine
@@ -73,9 +75,9 @@ class Preset:
     afm.AFMConfig, both with the paper's defaults); `act.cameras` and `afm.route` are filled per task and arm.
     """
     name: str = "paper"
-    # demos: must equal the recorded data's SimConfig (sizes defined once, in sim_tasks.PRESET_SIZES)
-    image_size: tuple[int, int] = sim_tasks.PRESET_SIZES["paper"][0]
-    tactile_size: tuple[int, int] = sim_tasks.PRESET_SIZES["paper"][1]
+    # demos: must equal the recorded data's SimConfig (sizes defined once, in sim_env.PRESET_SIZES)
+    image_size: tuple[int, int] = sim_env.PRESET_SIZES["paper"][0]
+    tactile_size: tuple[int, int] = sim_env.PRESET_SIZES["paper"][1]
     act: act.ACTConfig = field(default_factory=act.ACTConfig)      # Sec. III-C: chunk 50, hidden 512, 8 heads, ...
     afm: afm.AFMConfig = field(default_factory=afm.AFMConfig)      # Sec. III-A/B: N = 100 future frames, 12 slots
     augment_shift: int = 0           # baseline training only: random shift of each camera image by up to this many
@@ -101,7 +103,7 @@ class Preset:
     baseline_preset: str | None = None   # the preset whose trained baseline the AFM family starts from (None:
                                          # this one); a preset that only re-runs the AFM stage names another
     afm_every_goal: bool = False     # a positive control only, beyond the paper: the AFM stage trains on every
-                                     # goal of each training scene (sim_tasks.episode_reset), the baseline on
+                                     # goal of each training scene (record_demos.episode_reset), the baseline on
                                      # the scenes' own goals
 
     def validate(self) -> None:
@@ -122,7 +124,7 @@ PAPER = Preset()
 # and seven decoder layers kept (GroupNorm and one decoder layer each won
 # on Put Shelf and lost on Insert Hole).
 CPU = dataclasses.replace(
-    PAPER, name="cpu", image_size=sim_tasks.PRESET_SIZES["cpu"][0], tactile_size=sim_tasks.PRESET_SIZES["cpu"][1],
+    PAPER, name="cpu", image_size=sim_env.PRESET_SIZES["cpu"][0], tactile_size=sim_env.PRESET_SIZES["cpu"][1],
     act=act.ACTConfig(hidden_dim=128, dim_feedforward=512),
     train_future_encoders=False, act_steps=1800, act_batch=32, act_lr=1e-4, afm_steps=500, micro_batch=16,
     lr=1e-4, gate_lr=4e-3, diag_every=50, ckpt_every=100)
@@ -136,8 +138,8 @@ PRESETS: dict[str, Preset] = {
         ckpt_every=PAPER.ckpt_every, baseline_preset="cpu"),
     # tests only: seconds per run
     "smoke": dataclasses.replace(
-        PAPER, name="smoke", image_size=sim_tasks.PRESET_SIZES["smoke"][0],
-        tactile_size=sim_tasks.PRESET_SIZES["smoke"][1],
+        PAPER, name="smoke", image_size=sim_env.PRESET_SIZES["smoke"][0],
+        tactile_size=sim_env.PRESET_SIZES["smoke"][1],
         act=act.ACTConfig(chunk_size=10, hidden_dim=32, n_heads=2, enc_layers=1, dec_layers=1, dim_feedforward=64,
                           dropout=0.0, latent_dim=8),
         afm=afm.AFMConfig(n_future=4, future_chunk=2), act_steps=4, act_batch=2, afm_steps=4, micro_batch=1,
@@ -218,12 +220,12 @@ class Demo:
 
 
 def goal_variants(task: str, episodes) -> list[int]:
-    """afm_every_goal: each of a control's scenes `episodes` with every goal (sim_tasks.episode_reset)."""
+    """afm_every_goal: each of a control's scenes `episodes` with every goal (record_demos.episode_reset)."""
     if task not in sim_tasks.CONTROLS:
         raise ValueError(f"--set afm_every_goal=true: --task {task} has one goal per scene; only a positive "
                          f"control ({', '.join(sim_tasks.CONTROLS)}) has goals to vary")
     goals = range(sim_tasks.CONTROLS[task].n_compartments)
-    return [sim_tasks.goal_variant(int(e), g) for g in goals for e in episodes]
+    return [record_demos.goal_variant(int(e), g) for g in goals for e in episodes]
 
 
 def variants_digest(data_dir: str, task: str, scenes: list[int], variants: list[int]) -> str:
@@ -231,7 +233,7 @@ def variants_digest(data_dir: str, task: str, scenes: list[int], variants: list[
     checked to be its scene (a variant recorded on a retry starts from another seed: another scene)."""
     manifest = storage.load_manifest(data_dir, task)
     rows = manifest["episodes"]
-    moved = [v for v in variants if rows[str(v)]["seed"] != rows[str(sim_tasks.variant_scene(v)[0])]["seed"]]
+    moved = [v for v in variants if rows[str(v)]["seed"] != rows[str(record_demos.variant_scene(v)[0])]["seed"]]
     if moved:
         raise ValueError(f"{storage.manifest_path(data_dir, task)}: goal variant(s) {moved} were recorded from "
                          "another seed than their scene (an expert retry); delete them and record again, or "
@@ -483,7 +485,8 @@ def build_optimizer(model: act.ACTPolicy, st: Stage):
 
 # ----------------------------------------------------------------------------- checkpoints
 
-SOURCE_FILES = ("storage.py", "sim_tasks.py", "tactile.py", "oracle.py", "afm.py", "act.py", "train.py")
+SOURCE_FILES = ("storage.py", "sim_env.py", "sim_tasks.py", "record_demos.py", "tactile.py", "oracle.py", "afm.py", "act.py",
+                "train.py")
 
 
 def code_version() -> str:
@@ -827,8 +830,8 @@ def trim_log(path: str, step: int) -> None:
 
 # ----------------------------------------------------------------------------- the command
 
-def sim_config(preset: Preset) -> sim_tasks.SimConfig:
-    return sim_tasks.SimConfig(image_size=tuple(preset.image_size), tactile=tuple(preset.tactile_size))
+def sim_config(preset: Preset) -> sim_env.SimConfig:
+    return sim_env.SimConfig(image_size=tuple(preset.image_size), tactile=tuple(preset.tactile_size))
 
 
 def ensure_demos(task: str, preset: Preset, data_dir: str, episodes, workers: int, log=print) -> None:
@@ -840,7 +843,7 @@ def ensure_demos(task: str, preset: Preset, data_dir: str, episodes, workers: in
     missing = sorted(set(episodes) - have)
     if missing:
         log(f"{len(missing)} demos of {task} are missing in {data_dir}: recording them with the scripted expert")
-        sim_tasks.record(task, missing, data_dir, sim_config(preset), workers=workers)
+        record_demos.record(task, missing, data_dir, sim_config(preset), workers=workers)
 
 
 BENCH_WARMUP = 3   # first steps of a benchmark excluded (allocator, oneDNN primitive creation)
@@ -856,7 +859,7 @@ def bench(preset: Preset, task: str, arms: tuple[str, ...], steps: int, log=prin
     out = {}
     with tempfile.TemporaryDirectory(prefix="bench_") as root:
         data, runs = os.path.join(root, "data"), os.path.join(root, "runs")
-        sim_tasks.record(task, [0, 1], data, sim_config(preset), workers=1)
+        record_demos.record(task, [0, 1], data, sim_config(preset), workers=1)
         for arm in ("act",) + tuple(a for a in arms if a != "act"):    # the AFM family starts from a baseline
             train(arm, task, timed, data, runs, steps=steps, episodes=[0, 1], log=lambda *_: None)
             with open(os.path.join(run_dir(runs, preset.name, task, arm), "log.jsonl")) as f:
@@ -938,7 +941,7 @@ def run_task(args: argparse.Namespace, preset: Preset, task: str, arms: tuple[st
     """Demos if missing, the baseline if an AFM-family arm needs it and it is missing, then each arm."""
     torchrun = int(os.environ.get("WORLD_SIZE", "1")) > 1
     if args.episodes:
-        episodes = needed = sim_tasks.parse_episodes(args.episodes)
+        episodes = needed = record_demos.parse_episodes(args.episodes)
     else:   # the training split, the development and evaluation oracles, so evaluate.py finds its demos too
         splits = split_episodes(task)
         episodes = splits["train"]

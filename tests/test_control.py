@@ -14,6 +14,8 @@ import act
 import afm
 import evaluate as ev
 import report
+import record_demos
+import sim_env
 import sim_tasks as st
 import storage
 import tactile
@@ -22,7 +24,7 @@ from report import RolloutResult, append_result, results_path, tally
 from tools import future_spread
 
 CONTROL = "put_shelf_choice"
-SIM = st.SimConfig(image_size=(32, 32), tactile=(32, 32))
+SIM = sim_env.SimConfig(image_size=(32, 32), tactile=(32, 32))
 
 
 # ---------------------------------------------------------------------------
@@ -71,7 +73,7 @@ def test_goal_is_drawn_from_the_seed_after_the_scene():
 def test_predicate_is_false_in_a_wrong_compartment():
     """The expert places into compartment 0; judged against compartment 1 or 2 the predicate fails."""
     with st.make_env(CONTROL, SIM) as env:
-        ep = st.run_expert(env, 4, render=False, goal=0)
+        ep = sim_env.run_expert(env, 4, render=False, goal=0)
         assert ep.success and env.predicate()
         assert env.task.outcome(env) == {"goal": 0, "placed": 0}
         for wrong in (1, 2):
@@ -81,26 +83,26 @@ def test_predicate_is_false_in_a_wrong_compartment():
 
 def test_expert_succeeds_on_at_least_95_percent_of_seeds():
     with st.make_env(CONTROL, SIM) as env:
-        wins = [st.run_expert(env, seed, render=False).success for seed in range(20)]
+        wins = [sim_env.run_expert(env, seed, render=False).success for seed in range(20)]
     assert sum(wins) >= 19, wins
 
 
 def test_goal_variants_demonstrate_one_scene_with_every_goal(tmp_path):
     """Episode 1000 + 100 g + i is scene i forced to goal g: recorded, the variant of i's own goal is demo i
     bit for bit, the others place elsewhere from the same first frame; evaluation refuses them."""
-    assert st.episode_reset(CONTROL, 1203, 1) == (st.episode_seed(3, 1), 2)
-    assert st.episode_reset(CONTROL, 3, 0) == (3, None)
-    assert st.episode_reset("put_shelf", 1203, 0) == (1203, None)       # only a control has goals to force
+    assert record_demos.episode_reset(CONTROL, 1203, 1) == (record_demos.episode_seed(3, 1), 2)
+    assert record_demos.episode_reset(CONTROL, 3, 0) == (3, None)
+    assert record_demos.episode_reset("put_shelf", 1203, 0) == (1203, None)       # only a control has goals to force
     with pytest.raises(ValueError, match="goal variants"):
-        st.episode_reset(CONTROL, 1300, 0)
+        record_demos.episode_reset(CONTROL, 1300, 0)
     with st.make_env(CONTROL, SIM) as env, pytest.raises(ValueError, match="no such goal"):
         env.reset(0, goal=3)
     with st.make_env(CONTROL, SIM) as env:
         env.reset(0, render=False)
         own = env.scene["goal"]
     other = (own + 1) % 3
-    variants = [st.GOAL_VARIANTS + 100 * g for g in (own, other)]
-    st.record(CONTROL, [0, *variants], str(tmp_path), SIM, workers=1)
+    variants = [record_demos.GOAL_VARIANTS + 100 * g for g in (own, other)]
+    record_demos.record(CONTROL, [0, *variants], str(tmp_path), SIM, workers=1)
     manifest = storage.load_manifest(str(tmp_path), CONTROL)
     rows = [manifest["episodes"][str(e)] for e in (0, *variants)]
     assert [r.get("goal") for r in rows] == [None, own, other] and {r["seed"] for r in rows} == {0}
@@ -179,7 +181,7 @@ def test_vision_only_policy_has_no_tactile_parameters():
 def test_vision_condition_refuses_a_tactile_checkpoint_and_vice_versa(tmp_path):
     smoke = train.PRESETS["smoke"]
     data, runs = str(tmp_path / "data"), str(tmp_path / "runs")
-    st.record("put_shelf", [0], data, train.sim_config(smoke), workers=1)
+    record_demos.record("put_shelf", [0], data, train.sim_config(smoke), workers=1)
     vision = train.override(smoke, ["act.tactile=[]"])
     train.train("act", "put_shelf", smoke, data, runs, steps=1, episodes=[0], log=lambda *_: None)
     train.train("act", "put_shelf", vision, data, runs, steps=1, episodes=[0], log=lambda *_: None)
@@ -201,9 +203,9 @@ def test_vision_condition_refuses_a_tactile_checkpoint_and_vice_versa(tmp_path):
 def test_afm_every_goal_trains_the_afm_stage_on_every_goal_of_the_baselines_scenes(tmp_path):
     every = train.override(train.PRESETS["smoke"], ["afm_every_goal=true"])
     data, runs = str(tmp_path / "data"), str(tmp_path / "runs")
-    variants = [st.GOAL_VARIANTS + 100 * g for g in range(3)]
+    variants = [record_demos.GOAL_VARIANTS + 100 * g for g in range(3)]
     assert train.goal_variants(CONTROL, [0]) == variants
-    st.record(CONTROL, [0, *variants], data, train.sim_config(every), workers=1)
+    record_demos.record(CONTROL, [0, *variants], data, train.sim_config(every), workers=1)
     base = train.train("act", CONTROL, every, data, runs, steps=1, episodes=[0], log=lambda *_: None)
     assert train.load_checkpoint(base)["data"]["train_episodes"] == [0]            # the baseline: the scene's own goal
     final = train.train("ifm", CONTROL, every, data, runs, steps=1, episodes=[0], log=lambda *_: None)
@@ -219,7 +221,7 @@ def test_afm_every_goal_trains_the_afm_stage_on_every_goal_of_the_baselines_scen
                                      train.stage(plain, "ifm", 1), CONTROL, plain, [0])
     with pytest.raises(ValueError, match="only a positive control"):
         train.goal_variants("put_shelf", [0])
-    manifest["episodes"][str(variants[1])]["seed"] = st.episode_seed(0, 1)   # as if recorded on a retry
+    manifest["episodes"][str(variants[1])]["seed"] = record_demos.episode_seed(0, 1)   # as if recorded on a retry
     storage.write_manifest(data, manifest)
     with pytest.raises(ValueError, match=r"variant\(s\) \[1100\] were recorded from another seed"):
         train.variants_digest(data, CONTROL, [0], variants)
@@ -232,7 +234,7 @@ def test_afm_every_goal_trains_the_afm_stage_on_every_goal_of_the_baselines_scen
 def test_afm_stage_seed_changes_its_samples_and_noise_never_the_baseline(tmp_path):
     smoke = train.PRESETS["smoke"]
     data, runs = str(tmp_path / "data"), str(tmp_path / "runs")
-    st.record("put_shelf", [0, 1], data, train.sim_config(smoke), workers=1)
+    record_demos.record("put_shelf", [0, 1], data, train.sim_config(smoke), workers=1)
     base = train.train("act", "put_shelf", smoke, data, runs, steps=1, episodes=[0, 1], log=lambda *_: None)
     before = storage.file_sha256(base)
     paths = {seed: train.train("ifm", "put_shelf", smoke, data, runs, seed=seed, episodes=[0, 1],

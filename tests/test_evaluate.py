@@ -20,6 +20,8 @@ import act
 import evaluate as ev
 import oracle
 import report
+import record_demos
+import sim_env
 import sim_tasks
 import storage
 import train
@@ -38,7 +40,7 @@ def bench(tmp_path_factory):
     root = tmp_path_factory.mktemp("eval")
     torch.set_num_threads(1)
     data, runs = str(root / "data"), str(root / "runs")
-    sim_tasks.record(TASK, TRAIN + EVAL, data, SIM, workers=1)
+    record_demos.record(TASK, TRAIN + EVAL, data, SIM, workers=1)
     for arm in train.ARMS:
         train.train(arm, TASK, SMOKE, data, runs, steps=1, episodes=TRAIN, log=lambda *_: None)
     return root, data, runs
@@ -327,7 +329,7 @@ def test_every_provider_runs_end_to_end_and_records_what_it_gave(bench, tmp_path
     _, data, runs = bench
     mine = str(tmp_path / "data")
     shutil.copytree(data, mine)
-    sim_tasks.record(TASK, [51], mine, SIM, workers=1)                # the donor of episode 50 (derangement of 50-99)
+    record_demos.record(TASK, [51], mine, SIM, workers=1)                # the donor of episode 50 (derangement of 50-99)
     conditions = ev.with_providers(["act", "ifm", "oracle"], ",".join(report.PROVIDERS))
     assert conditions[:3] == ["act", "ifm", "ifm@visual-mismatch"] and len(conditions) == 11
     cfg = EvalConfig(preset="smoke", data=mine, runs=runs, results=str(tmp_path / "results"), workers=1,
@@ -401,7 +403,7 @@ def test_wrong_arm_task_preset_demos_or_sizes_refused(bench):
     more = json.loads(json.dumps(sha))
     more["episodes"]["99"] = dict(more["episodes"][str(TRAIN[0])], seed=99)   # a new eval demo is fine
     assert ev.check_checkpoint(afm, "oracle", TASK, "smoke", SIM, more)["arm"] == "afm"
-    bigger = sim_tasks.SimConfig(image_size=(48, 48), tactile=SMOKE.tactile_size)
+    bigger = sim_env.SimConfig(image_size=(48, 48), tactile=SMOKE.tactile_size)
     with pytest.raises(ValueError, match=r"trained with image_size \(32, 32\), the environment renders \(48, 48\)"):
         ev.check_checkpoint(afm, "oracle", TASK, "smoke", bigger, sha)
 

@@ -11,6 +11,8 @@ import numpy as np
 import pybullet as p
 import pytest
 
+import record_demos
+import sim_env
 import sim_tasks as st
 
 INSERTION_TASKS = ("insert_hdmi", "insert_hole", "insert_tube")
@@ -42,7 +44,7 @@ def test_object_starts_away_from_its_hole_and_the_seed_sets_the_scene(envs, name
 def test_expert_ends_with_the_tip_deep_and_on_the_axis(envs, name):
     env = envs[name]
     for seed in (0, 1):
-        ep = st.run_expert(env, seed, render=False)
+        ep = sim_env.run_expert(env, seed, render=False)
         assert ep.success, f"{name} seed {seed}"
         assert len(ep.action_calls) < env.horizon                     # early stop on success
         depth, lateral, cos = env.task.tip_state(env)
@@ -53,10 +55,10 @@ def test_expert_ends_with_the_tip_deep_and_on_the_axis(envs, name):
 def test_expert_aimed_1cm_off_the_hole_fails(name):
     """The clearances (2 mm, 0.8 mm) leave no room for a 1 cm aim error, either side."""
     task = copy.copy(st.TASKS[name])
-    with st.Env(task, st.SimConfig()) as env:
+    with sim_env.Env(task, sim_env.SimConfig()) as env:
         for seed, offset in ((0, 0.01), (1, -0.01)):
             task.aim_offset = offset
-            ep = st.run_expert(env, seed, render=False)
+            ep = sim_env.run_expert(env, seed, render=False)
             assert not ep.success, f"{name} seed {seed} offset {offset}"
             depth, lateral, _ = task.tip_state(env)
             assert depth < task.depth_min or lateral > task.lateral_tol   # not in the hole
@@ -66,8 +68,8 @@ def test_off_centre_grasp_is_measured_and_compensated():
     """The expert reads the object's pose in the hand, so a 1 cm off-centre grasp still inserts."""
     task = copy.copy(st.TASKS["insert_hole"])
     task.grasp_offset = (0.01, 0.0)
-    with st.Env(task, st.SimConfig()) as env:
-        assert st.run_expert(env, 2, render=False).success
+    with sim_env.Env(task, sim_env.SimConfig()) as env:
+        assert sim_env.run_expert(env, 2, render=False).success
 
 
 def test_peg_dropped_into_the_hole_is_not_a_success(envs):
@@ -104,7 +106,7 @@ def test_pitched_slot_axis_leans_toward_the_robot(envs):
     env = envs["insert_tube"]
     for seed in (0, 1, 2):
         env.reset(seed, render=False)
-        axis = st.frame_axes(env.scene["hole_orn"])[:, 2]
+        axis = sim_env.frame_axes(env.scene["hole_orn"])[:, 2]
         pitch = np.degrees(np.arccos(axis[2]))
         assert 15.0 <= pitch <= 30.0 and axis[0] < 0 and abs(axis[1]) < 1e-9
 
@@ -112,35 +114,35 @@ def test_pitched_slot_axis_leans_toward_the_robot(envs):
 def test_hole_walls_leave_the_stated_clearance():
     """The fixture's opening is the peg's diameter + 2 mm: the walls' inner faces sit at +-side/2."""
     side = 0.026
-    boxes = st.hole_walls(side, side, 0.06, 0.047, 0.0)
+    boxes = sim_env.hole_walls(side, side, 0.06, 0.047, 0.0)
     inner = sorted(abs(c[0]) - h[0] for c, h in boxes if c[1] == 0.0) + \
         sorted(abs(c[1]) - h[1] for c, h in boxes if c[0] == 0.0)
     np.testing.assert_allclose(inner, [side / 2] * 4, atol=1e-12)
-    assert len(st.hole_walls(side, side, 0.06, 0.01, 0.005)) == 5       # a floor closes the bottom
+    assert len(sim_env.hole_walls(side, side, 0.06, 0.01, 0.005)) == 5       # a floor closes the bottom
 
 
 def test_same_seed_same_trajectory_across_envs():
     """Bitwise: the expert's actions and the final world do not depend on an env's history."""
     with st.make_env("insert_tube") as a, st.make_env("insert_tube") as b:
-        st.run_expert(a, 1, render=False)                               # give `a` a history first
-        ep_a = st.run_expert(a, 3, render=False)
-        ep_b = st.run_expert(b, 3, render=False)
+        sim_env.run_expert(a, 1, render=False)                               # give `a` a history first
+        ep_a = sim_env.run_expert(a, 3, render=False)
+        ep_b = sim_env.run_expert(b, 3, render=False)
     np.testing.assert_array_equal(ep_a.action_calls, ep_b.action_calls)
     np.testing.assert_array_equal(ep_a.final_state, ep_b.final_state)
 
 
 def test_replay_verification_of_an_insertion(envs):
     env = envs["insert_hdmi"]
-    ep = st.run_expert(env, 4, render=False)
-    assert ep.success and st.verify("insert_hdmi", env.sim, ep)
+    ep = sim_env.run_expert(env, 4, render=False)
+    assert ep.success and record_demos.verify("insert_hdmi", env.sim, ep)
     tampered = copy.copy(ep)
     tampered.action_calls = ep.action_calls.copy()
     tampered.action_calls[-20:, 0] += 0.01                            # swing the base joint while inserting
-    assert not st.verify("insert_hdmi", env.sim, tampered)
+    assert not record_demos.verify("insert_hdmi", env.sim, tampered)
 
 
 def test_rendered_observation_has_both_cameras_for_insert_tube():
-    with st.make_env("insert_tube", st.SimConfig(image_size=(48, 64), tactile=(24, 24))) as env:
+    with st.make_env("insert_tube", sim_env.SimConfig(image_size=(48, 64), tactile=(24, 24))) as env:
         obs = env.reset(0, render=True)
         assert set(obs["images"]) == {"cam_high", "cam_wrist", "tac_left", "tac_right"}
         assert obs["images"]["cam_wrist"].shape == (48, 64, 3) and obs["images"]["cam_wrist"].dtype == np.uint8

@@ -13,6 +13,8 @@ import shutil
 import numpy as np
 import pytest
 
+import record_demos
+import sim_env
 import sim_tasks as st
 import storage
 
@@ -58,7 +60,7 @@ def test_task_builds_and_predicate_is_false_at_reset(envs, name):
 @pytest.mark.parametrize("name", ALL_TASKS)
 def test_expert_succeeds_on_two_fixed_seeds(envs, name):
     for seed in (0, 1):
-        ep = st.run_expert(envs[name], seed, render=False)
+        ep = sim_env.run_expert(envs[name], seed, render=False)
         assert ep.success, f"{name} seed {seed}"
         assert len(ep.action_calls) < envs[name].horizon              # early stop on success
         assert len(ep.qpos) == -(-len(ep.action_calls) // 2)          # T = ceil(P / 2)
@@ -68,7 +70,7 @@ def test_expert_succeeds_on_two_fixed_seeds(envs, name):
 @pytest.mark.parametrize("name", ALL_TASKS)
 def test_holding_the_initial_joints_fails(envs, name):
     env = envs[name]
-    ep = st.run_expert(env, 0, render=False, policy=hold_initial_joints(env))
+    ep = sim_env.run_expert(env, 0, render=False, policy=hold_initial_joints(env))
     assert not ep.success and len(ep.action_calls) == env.horizon
 
 
@@ -76,19 +78,19 @@ def test_off_centre_grasp_fails_put_shelf():
     """Put Shelf's 1 cm lateral tolerance: a grasp 15 mm off the bottle's axis lands outside it."""
     task = copy.copy(st.TASKS["put_shelf"])
     task.grasp_offset = (0.015, 0.0)
-    with st.Env(task, st.SimConfig()) as env:
+    with sim_env.Env(task, sim_env.SimConfig()) as env:
         for seed in (0, 1):
-            assert not st.run_expert(env, seed, render=False).success
+            assert not sim_env.run_expert(env, seed, render=False).success
 
 
 def test_same_seed_is_bitwise_reproducible_and_seeds_differ(envs):
     env = envs["lift_can"]
     env.reset(3, render=False)
     first = env.state_vector()
-    ep_a = st.run_expert(env, 3, render=False)
+    ep_a = sim_env.run_expert(env, 3, render=False)
     env.reset(3, render=False)
     np.testing.assert_array_equal(env.state_vector(), first)
-    ep_b = st.run_expert(env, 3, render=False)
+    ep_b = sim_env.run_expert(env, 3, render=False)
     np.testing.assert_array_equal(ep_a.action_calls, ep_b.action_calls)
     np.testing.assert_array_equal(ep_a.final_state, ep_b.final_state)
     env.reset(4, render=False)
@@ -97,31 +99,31 @@ def test_same_seed_is_bitwise_reproducible_and_seeds_differ(envs):
 
 def test_replay_verification_accepts_the_demo_and_rejects_a_changed_one(envs):
     env = envs["pull_out_key"]
-    ep = st.run_expert(env, 1, render=False)
-    assert st.verify("pull_out_key", env.sim, ep)
+    ep = sim_env.run_expert(env, 1, render=False)
+    assert record_demos.verify("pull_out_key", env.sim, ep)
     tampered = copy.copy(ep)
     tampered.action_calls = ep.action_calls.copy()
     tampered.action_calls[:, 6] += 0.02                               # a slightly different wrist: other final state
-    assert not st.verify("pull_out_key", env.sim, tampered)
+    assert not record_demos.verify("pull_out_key", env.sim, tampered)
 
 
 def test_ik_is_exact_with_the_hand_tilted(envs):
     """pybullet's solver alone left 2-6 mm here (29 degrees of tilt from home); Env.ik refines to IK_TOL."""
     env = envs["insert_tube"]
     env.reset(0, render=False)
-    orn = st.quat((np.pi, -0.5, 0.0))                                 # hand tilted ~29 degrees off vertical
+    orn = sim_env.quat((np.pi, -0.5, 0.0))                                 # hand tilted ~29 degrees off vertical
     pos = np.array([0.52, 0.10, 0.20])
     q = env.ik(pos, orn)                                               # from the home posture
     got_p, got_o = env.fk(q)
     assert np.linalg.norm(got_p - pos) < 2e-5 and abs(float(np.dot(got_o, orn))) > 1 - 1e-9
-    assert np.linalg.norm(st.rotation_error(got_o, orn)) < 2e-5
+    assert np.linalg.norm(sim_env.rotation_error(got_o, orn)) < 2e-5
 
 
 def test_rotation_error_resolves_small_angles():
     """pybullet's float32 axis-angle reads a 1e-4 rad turn as 0 or 7e-4 rad about a wrong axis."""
-    q0 = st.quat((0.3, -0.2, 1.1))
+    q0 = sim_env.quat((0.3, -0.2, 1.1))
     for axis, angle in (((0.0, 0.0, 1.0), 1e-4), ((0.6, 0.8, 0.0), 0.5), ((1.0, 0.0, 0.0), -2.0)):
-        got = st.rotation_error(q0, st.rotate_about(q0, axis, angle))
+        got = sim_env.rotation_error(q0, sim_env.rotate_about(q0, axis, angle))
         np.testing.assert_allclose(got, np.asarray(axis) * angle, atol=1e-6)
 
 
@@ -133,7 +135,7 @@ def test_step_rejects_a_bad_action(envs):
 
 
 def test_rendered_observation_has_the_camera_contract():
-    with st.make_env("lift_can", st.SimConfig(image_size=(48, 64), tactile=(24, 24))) as env:
+    with st.make_env("lift_can", sim_env.SimConfig(image_size=(48, 64), tactile=(24, 24))) as env:
         obs = env.reset(0, render=True)
         assert set(obs["images"]) == {"cam_high", "cam_wrist", "tac_left", "tac_right"}
         assert obs["images"]["cam_high"].shape == (48, 64, 3) and obs["images"]["cam_wrist"].dtype == np.uint8
@@ -143,8 +145,8 @@ def test_rendered_observation_has_the_camera_contract():
 
 def test_recorder_writes_the_layout_resumes_and_refuses_truncated_files(tmp_path):
     out = str(tmp_path / "data")
-    sim = st.SimConfig()
-    stats = st.record("lift_bottle", [0], out, sim, workers=1)
+    sim = sim_env.SimConfig()
+    stats = record_demos.record("lift_bottle", [0], out, sim, workers=1)
     assert stats["recorded"] == 1 and stats["first_try"] == 1
     path = os.path.join(out, "lift_bottle", "episode_0.hdf5")
     ep = storage.read_episode(path)
@@ -166,7 +168,7 @@ def test_recorder_writes_the_layout_resumes_and_refuses_truncated_files(tmp_path
     assert row["sha256"] == storage.file_sha256(path) and row["calls"] == P
     assert not [n for n in os.listdir(os.path.dirname(path)) if n.endswith(".tmp")]
 
-    again = st.record("lift_bottle", [0], out, sim, workers=1)       # finished episodes are skipped
+    again = record_demos.record("lift_bottle", [0], out, sim, workers=1)       # finished episodes are skipped
     assert again["done"] == 1 and again["recorded"] == 0
 
     broken = str(tmp_path / "broken.hdf5")
@@ -183,26 +185,26 @@ def test_recorder_writes_the_layout_resumes_and_refuses_truncated_files(tmp_path
 def test_manifest_of_another_configuration_is_refused(tmp_path):
     out = str(tmp_path)
     storage.write_manifest(out, {"task": "lift_can", "predicate_version": st.TASKS["lift_can"].predicate_version,
-                            "sim_config": st.SimConfig(image_size=(32, 32)).to_dict(), "episodes": {}})
+                            "sim_config": sim_env.SimConfig(image_size=(32, 32)).to_dict(), "episodes": {}})
     with pytest.raises(ValueError, match="sim_config"):
-        st.read_manifest(out, "lift_can", st.SimConfig())
+        record_demos.read_manifest(out, "lift_can", sim_env.SimConfig())
 
 
 def test_cli_list_and_episode_parsing(capsys):
-    assert st.main(["--list"]) == 0
+    assert record_demos.main(["--list"]) == 0
     printed = capsys.readouterr().out
     assert all(name in printed for name in ALL_TASKS)
-    assert st.parse_episodes("0-2,7") == [0, 1, 2, 7]
+    assert record_demos.parse_episodes("0-2,7") == [0, 1, 2, 7]
     with pytest.raises(ValueError, match="--episodes"):
-        st.parse_episodes("a-b")
-    assert st.main(["--task", "nope"]) == 2
+        record_demos.parse_episodes("a-b")
+    assert record_demos.main(["--task", "nope"]) == 2
 
 
 def test_cli_gif_of_an_insertion_expert(tmp_path):
     """--gif: head camera beside the two tactile views (scaled to its height), one frame per stored frame."""
     from PIL import Image
     path = str(tmp_path / "hole.gif")
-    assert st.main(["--task", "insert_hole", "--episodes", "0", "--gif", path,
+    assert record_demos.main(["--task", "insert_hole", "--episodes", "0", "--gif", path,
                     "--image-size", "32", "32", "--tactile-size", "16", "16"]) == 0
     with Image.open(path) as gif:
         assert gif.size == (3 * 3 * 32, 3 * 32)                      # three 32x32 views, scaled 3x
@@ -211,14 +213,14 @@ def test_cli_gif_of_an_insertion_expert(tmp_path):
             gif.seek(i)
             shown_ms += gif.info["duration"]
     with st.make_env("insert_hole") as env:
-        calls = len(st.run_expert(env, 0, render=False).action_calls)
+        calls = len(sim_env.run_expert(env, 0, render=False).action_calls)
     assert shown_ms == 200 * -(-calls // 2)                           # 0.2 s per stored frame (2 calls at 10 Hz)
 
 
 def test_sim_config_round_trips_through_json():
-    sim = st.SimConfig(image_size=(48, 64), tactile=(24, 24))
+    sim = sim_env.SimConfig(image_size=(48, 64), tactile=(24, 24))
     d = json.loads(json.dumps(sim.to_dict()))
-    assert st.SimConfig.from_dict(d).to_dict() == sim.to_dict()
+    assert sim_env.SimConfig.from_dict(d).to_dict() == sim.to_dict()
     assert d["tactile"]["size"] == [24, 24] and sim.steps_per_call == 24
 
 
@@ -228,7 +230,7 @@ def test_recorded_frames_equal_what_a_rollout_renders(task, seed):
     (the tactile markers' contact onset is tracked at every call in both)."""
     env = st.make_env(task)
     try:
-        ep = st.run_expert(env, seed=seed, render=True)
+        ep = sim_env.run_expert(env, seed=seed, render=True)
         obs = env.reset(seed)
         seen = {k: [v] for k, v in obs["images"].items()}
         for a in ep.action_calls[:-1]:

@@ -5,6 +5,7 @@ import numpy as np
 import pybullet as p
 import pytest
 
+import sim_env
 import sim_tasks
 import tactile as T
 
@@ -15,7 +16,7 @@ PITCH = CFG.pad_size[1] / CFG.size[1]          # m per pixel (square pixels by d
 @pytest.fixture
 def rig():
     client = p.connect(p.DIRECT)
-    robot = sim_tasks.panda_rig(client)
+    robot = sim_env.panda_rig(client)
     left, right = T.attach_panda(client, robot, CFG)
     yield client, robot, left, right
     p.disconnect(client)
@@ -220,7 +221,7 @@ def test_output_is_deterministic():
     def once():
         client = p.connect(p.DIRECT)
         try:
-            robot = sim_tasks.panda_rig(client)
+            robot = sim_env.panda_rig(client)
             left, right = T.attach_panda(client, robot, CFG)
             sphere = T.make_probe(client, "sphere", 0.010)
             T.place_on_pad(left, sphere, (0.001, 0.0, 0.010 - 0.0005))
@@ -242,7 +243,7 @@ def test_rendering_only_reads_the_simulation():
         client = p.connect(p.DIRECT)
         try:
             p.setGravity(0, 0, -9.81, physicsClientId=client)
-            robot = sim_tasks.panda_rig(client, opening=0.05)
+            robot = sim_env.panda_rig(client, opening=0.05)
             left, right = T.attach_panda(client, robot, CFG)
             can = T.make_probe(client, "cylinder", 0.015, length=0.06, mass=0.2)
             middle = (left.pad_frame()[0] + right.pad_frame()[0]) / 2
@@ -291,7 +292,7 @@ def test_insert_hdmi_grip_shows_on_both_pads(seed):
 
 
 def test_depth_agrees_with_pybullet_penetration():
-    placed, pressed = T.calibration_tables(sim_tasks.panda_rig, depths_mm=(0.1, 0.5, 1.5), forces=(2.0, 20.0))
+    placed, pressed = T.calibration_tables(sim_env.panda_rig, depths_mm=(0.1, 0.5, 1.5), forces=(2.0, 20.0))
     for depth, u, v, physics, read in placed:
         assert abs(read - physics) < 0.05                                    # mm; the residual is the pad mesh's tilt
         assert abs(read - depth) < 0.02
@@ -316,7 +317,7 @@ def test_bad_input_errors(rig):
 def test_gallery_cli_writes_small_png(tmp_path):
     from PIL import Image
     out = tmp_path / "gallery.png"
-    assert T.main(["--gallery", str(out)], sim_tasks.panda_rig) == 0
+    assert T.main(["--gallery", str(out)], sim_env.panda_rig) == 0
     img = Image.open(out)
     assert img.size[0] > 7 * 128 and os.path.getsize(out) < 200 * 1024
     assert len(np.unique(np.asarray(img).reshape(-1, 3), axis=0)) > 1000       # real images, not blank panels

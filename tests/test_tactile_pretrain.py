@@ -13,7 +13,7 @@ import torch
 import torchvision
 
 import act
-import sim_tasks
+import sim_env
 import storage
 import tactile
 import tactile_pretrain as tp
@@ -101,7 +101,7 @@ def test_centroid_of_a_constructed_press_by_hand():
 def test_a_real_sphere_press_gives_its_targets_and_the_right_pad_its_mirror():
     """A 5 mm sphere pressed 0.5 mm at (u, v) = (2, -1) mm on the real sensor: the centroid sits under its
     centre, the press is the commanded one; the same contact served as the right pad is the left mirrored."""
-    rig = tp.ContactRig(sim_tasks.panda_rig, tactile.TactileConfig(size=(32, 32)))
+    rig = tp.ContactRig(sim_env.panda_rig, tactile.TactileConfig(size=(32, 32)))
     try:
         cls = tp.CONTACT_CLASSES[tp.CLASS_NAMES.index("sphere")]
         place = tp.Placement(body_index=1, position=np.array([0.002, -0.001, 0.005 - 0.0005]), rotation=np.eye(3),
@@ -118,7 +118,7 @@ def test_a_real_sphere_press_gives_its_targets_and_the_right_pad_its_mirror():
 
 
 def test_a_slid_contact_moves_the_markers_and_records_its_shear():
-    rig = tp.ContactRig(sim_tasks.panda_rig, tactile.TactileConfig(size=(32, 32)))
+    rig = tp.ContactRig(sim_env.panda_rig, tactile.TactileConfig(size=(32, 32)))
     try:
         cls = tp.CONTACT_CLASSES[tp.CLASS_NAMES.index("sphere")]
         base = dict(body_index=3, rotation=np.eye(3), press=0.0006, pose_uv=np.zeros(2), pose_angle=float("nan"))

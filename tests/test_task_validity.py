@@ -14,6 +14,8 @@ import pybullet as p
 import pytest
 
 import oracle
+import record_demos
+import sim_env
 import sim_tasks as st
 import storage
 from conftest import write_demo_folder
@@ -36,7 +38,7 @@ def envs():
 def test_shortcut_fails(envs, task, name):
     env = envs(task)
     for seed in (0, 1):
-        ep = st.run_expert(env, seed, render=False, policy=audit.SHORTCUTS[task][name](env))
+        ep = sim_env.run_expert(env, seed, render=False, policy=audit.SHORTCUTS[task][name](env))
         assert not ep.success and len(ep.action_calls) == env.horizon, f"{task}: {name}, seed {seed}"
 
 
@@ -44,14 +46,14 @@ def test_shortcuts_reach_what_version_1_counted(envs):
     """The shortcuts really do the thing version 1 accepted: a bottle at its target that was never lifted,
     a plug fully in the port but let go, a gripped key pulled on without turning (it stays in its seat)."""
     env = envs("lift_bottle")
-    st.run_expert(env, 0, render=False, policy=audit.bottle_dragged_to_the_wall(env))
+    sim_env.run_expert(env, 0, render=False, policy=audit.bottle_dragged_to_the_wall(env))
     pos, _ = env.body_pose(env.scene["bottle"])
     assert np.linalg.norm(pos[:2] - env.scene["target"]) < env.task.xy_tol and not env.scene["lifted"]
     env = envs("insert_hdmi")
-    st.run_expert(env, 0, render=False, policy=audit.plug_dropped_from_the_hover_point(env))
+    sim_env.run_expert(env, 0, render=False, policy=audit.plug_dropped_from_the_hover_point(env))
     assert env.task.inserted(env) and not env.finger_contacts(env.scene["held"])
     env = envs("pull_out_key")
-    st.run_expert(env, 1, render=False, policy=audit.key_pulled_without_turning(env))
+    sim_env.run_expert(env, 1, render=False, policy=audit.key_pulled_without_turning(env))
     theta, out = env.task.key_state(env)
     assert out <= env.task.seat_depth and abs(math.degrees(theta)) > 10.0   # the fingers slid up off the bow
 
@@ -96,13 +98,13 @@ def test_fingers_twisting_a_seated_key_do_not_sink_into_it(envs):
 def test_random_actions_fail(envs, name):
     env = envs(name)
     rng = np.random.default_rng(1)
-    home = np.array(st.PANDA_HOME)
+    home = np.array(sim_env.PANDA_HOME)
 
     def random_policy():
         while True:
             yield np.append(home + rng.normal(0.0, 0.3, 7), rng.uniform(0.0, 0.08)).astype(np.float32)
 
-    assert not st.run_expert(env, 0, render=False, policy=random_policy()).success
+    assert not sim_env.run_expert(env, 0, render=False, policy=random_policy()).success
 
 
 def test_success_needs_the_predicate_for_the_whole_dwell(envs):
@@ -131,7 +133,7 @@ def test_success_needs_the_predicate_for_the_whole_dwell(envs):
 
 def test_demo_ends_when_the_success_has_persisted(envs):
     env = envs("insert_hole")
-    ep = st.run_expert(env, 0, render=False)
+    ep = sim_env.run_expert(env, 0, render=False)
     assert ep.success and env.streak == env.dwell_calls
     env.reset(0, render=False)
     held = []
@@ -149,14 +151,14 @@ def test_object_supported_by_the_hand_is_not_released(envs):
     bottle, target, task = env.scene["bottle"], env.scene["target"], env.task
     p.resetBasePositionAndOrientation(bottle, target.tolist(), (0, 0, 0, 1), physicsClientId=env.client)
     top = target[2] + task.height / 2
-    q = env.ik((target[0], target[1], top - 0.041), st.top_down(math.pi / 2))   # palm ~1 mm into the top
-    for j, v in zip(st.PANDA_ARM_JOINTS, q):
+    q = env.ik((target[0], target[1], top - 0.041), sim_env.top_down(math.pi / 2))   # palm ~1 mm into the top
+    for j, v in zip(sim_env.PANDA_ARM_JOINTS, q):
         p.resetJointState(env.robot, j, float(v), physicsClientId=env.client)
     for _ in range(5):
-        env.step(st.action(q, st.PANDA_MAX_WIDTH), render=False)
+        env.step(sim_env.action(q, sim_env.PANDA_MAX_WIDTH), render=False)
     assert not env.finger_contacts(bottle) and env.touching(env.robot, bottle)   # the palm, not a finger
     pos, _ = env.body_pose(bottle)
-    assert np.all(np.abs(pos - target) < task.tol) and st.tilt_deg(env, bottle) < task.max_tilt
+    assert np.all(np.abs(pos - target) < task.tol) and sim_env.tilt_deg(env, bottle) < task.max_tilt
     assert not env.released(bottle) and not env.predicate()
 
 
@@ -179,7 +181,7 @@ def test_demos_go_on_after_the_release(envs, name):
     """
     env = envs(name)
     for seed in (0, 1):
-        ep = st.run_expert(env, seed, render=False)
+        ep = sim_env.run_expert(env, seed, render=False)
         after = audit.calls_after_release(ep.action_calls)
         assert ep.success and after is not None and after >= env.dwell_calls - 1, f"{name} seed {seed}: {after}"
 
@@ -191,25 +193,25 @@ def test_a_knocked_off_object_lands_on_the_floor(envs):
     for _ in range(20):
         env.step(env.last_action, render=False)
     z = env.body_pose(env.scene["can"])[0][2]
-    assert st.FLOOR_Z < z < st.FLOOR_Z + 0.1 and env.body_speed(env.scene["can"]) < 0.05
+    assert sim_env.FLOOR_Z < z < sim_env.FLOOR_Z + 0.1 and env.body_speed(env.scene["can"]) < 0.05
 
 
 # ----------------------------------------------------------------------------- the recorder's reliability
 
 def test_identical_content_gives_identical_files(tmp_path, envs):
     env = envs("lift_can")
-    ep = st.run_expert(env, 0, render=True)
+    ep = sim_env.run_expert(env, 0, render=True)
     a, b = str(tmp_path / "a.hdf5"), str(tmp_path / "b.hdf5")
-    st.write_episode(a, ep, 0, env.sim, env.task)
+    record_demos.write_episode(a, ep, 0, env.sim, env.task)
     time.sleep(1.1)                                                   # HDF5 stamps times in whole seconds
-    st.write_episode(b, ep, 0, env.sim, env.task)
+    record_demos.write_episode(b, ep, 0, env.sim, env.task)
     assert storage.file_sha256(a) == storage.file_sha256(b)
     np.testing.assert_array_equal(storage.read_episode(a)["action_calls"], ep.action_calls)
 
 
 def test_stale_temp_files_are_removed_and_a_rehashed_truncated_file_is_re_recorded(tmp_path, capsys):
     out = str(tmp_path / "data")
-    st.record("lift_bottle", [0], out, st.SimConfig(), workers=1)
+    record_demos.record("lift_bottle", [0], out, sim_env.SimConfig(), workers=1)
     folder = os.path.join(out, "lift_bottle")
     stale = os.path.join(folder, "episode_7.hdf5.abc123.tmp")
     with open(stale, "wb") as f:
@@ -217,21 +219,21 @@ def test_stale_temp_files_are_removed_and_a_rehashed_truncated_file_is_re_record
     path = os.path.join(folder, "episode_0.hdf5")
     with open(path, "r+b") as f:
         f.truncate(os.path.getsize(path) // 2)
-    manifest = st.read_manifest(out, "lift_bottle", st.SimConfig())
+    manifest = record_demos.read_manifest(out, "lift_bottle", sim_env.SimConfig())
     manifest["episodes"]["0"]["sha256"] = storage.file_sha256(path)    # someone "fixed" the hash
     storage.write_manifest(out, manifest)
-    again = st.record("lift_bottle", [0], out, st.SimConfig(), workers=1)
+    again = record_demos.record("lift_bottle", [0], out, sim_env.SimConfig(), workers=1)
     assert again["recorded"] == 1 and not os.path.exists(stale)
     assert "removed 1 temp file" in capsys.readouterr().out
-    assert st.is_finished(out, "lift_bottle", st.read_manifest(out, "lift_bottle", st.SimConfig())["episodes"]["0"])
-    with st.recorder_lock(out, "lift_bottle"):                        # a second recorder on the same task waits its turn
+    assert record_demos.is_finished(out, "lift_bottle", record_demos.read_manifest(out, "lift_bottle", sim_env.SimConfig())["episodes"]["0"])
+    with record_demos.recorder_lock(out, "lift_bottle"):                        # a second recorder on the same task waits its turn
         with pytest.raises(ValueError, match="another recorder"):
-            st.record("lift_bottle", [1], out, st.SimConfig(), workers=1)
+            record_demos.record("lift_bottle", [1], out, sim_env.SimConfig(), workers=1)
 
 
 def test_bad_command_lines_get_one_line_errors(capsys):
-    assert st.main(["--task", "put_shelf", "--image-size", "0", "0", "--out", "/nonexistent"]) == 2
-    assert st.main(["--task", "put_shelf", "--episodes", "5-2", "--out", "/nonexistent"]) == 2
+    assert record_demos.main(["--task", "put_shelf", "--image-size", "0", "0", "--out", "/nonexistent"]) == 2
+    assert record_demos.main(["--task", "put_shelf", "--episodes", "5-2", "--out", "/nonexistent"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 2 and "image_size (0, 0)" in err[0] and "reversed" in err[1] and "2-5" in err[1]
     import evaluate

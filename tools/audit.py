@@ -1,6 +1,6 @@
 """The task audit a skeptical reviewer would run: shortcut policies, pixel sizes, calls after the release.
 
-Each shortcut is a generator policy for `sim_tasks.run_expert(env, seed,
+Each shortcut is a generator policy for `sim_env.run_expert(env, seed,
 policy=...)`, built from the experts' own primitives; a valid task makes
 every one of them fail. The tests use them on a few seeds; the command line
 counts them over more seeds, measures how many head-camera pixels the objects
@@ -22,6 +22,8 @@ import sys
 import numpy as np
 import pybullet as p
 
+import record_demos
+import sim_env
 import sim_tasks as st
 import storage
 
@@ -30,8 +32,8 @@ def key_pulled_without_turning(env):
     """Grasp the key at its starting angle and pull straight out, never turning it back."""
     pos, _ = env.task.grasp_pose(env)
     yield from env.task.grasp_key(env)
-    yield from st.move_to(env, pos + (0.0, 0.0, 0.045), speed=0.03)
-    yield from st.hold_still(env)
+    yield from sim_env.move_to(env, pos + (0.0, 0.0, 0.045), speed=0.03)
+    yield from sim_env.hold_still(env)
 
 
 def key_jiggled_out(env):
@@ -40,8 +42,8 @@ def key_jiggled_out(env):
     yield from env.task.grasp_key(env)
     for i in range(30):
         yaw = theta + math.radians(10.0) * (1 if i % 2 else -1)
-        yield from st.move_to(env, pos + (0.0, 0.0, 0.0015 * (i + 1)), st.top_down(yaw), rot_speed=2.0)
-    yield from st.hold_still(env)
+        yield from sim_env.move_to(env, pos + (0.0, 0.0, 0.0015 * (i + 1)), sim_env.top_down(yaw), rot_speed=2.0)
+    yield from sim_env.hold_still(env)
 
 
 def bottle_dragged_to_the_wall(env):
@@ -50,16 +52,16 @@ def bottle_dragged_to_the_wall(env):
     b = s["bottle"]
     pos, _ = env.body_pose(b)
     grasp_z = task.height - 0.035
-    down = st.top_down(0.0)
-    yield from st.move_to(env, (pos[0], pos[1], grasp_z + 0.08), down, width=st.PANDA_MAX_WIDTH)
-    yield from st.move_to(env, (pos[0], pos[1], grasp_z), down, speed=0.08)
-    yield from st.grasp(env, b)
+    down = sim_env.top_down(0.0)
+    yield from sim_env.move_to(env, (pos[0], pos[1], grasp_z + 0.08), down, width=sim_env.PANDA_MAX_WIDTH)
+    yield from sim_env.move_to(env, (pos[0], pos[1], grasp_z), down, speed=0.08)
+    yield from sim_env.grasp(env, b)
     tx, ty = s["target"]
-    yield from st.move_to(env, (tx - 0.025, ty, grasp_z + 0.001), speed=0.05)
-    yield from st.move_to(env, (tx + 0.01, ty, grasp_z + 0.001), speed=0.03, until=st.contact_with(env, b, s["wall"]))
-    yield from st.release(env, width=st.PANDA_MAX_WIDTH, calls=4)
-    yield from st.lift(env, 0.08)
-    yield from st.hold_still(env)
+    yield from sim_env.move_to(env, (tx - 0.025, ty, grasp_z + 0.001), speed=0.05)
+    yield from sim_env.move_to(env, (tx + 0.01, ty, grasp_z + 0.001), speed=0.03, until=sim_env.contact_with(env, b, s["wall"]))
+    yield from sim_env.release(env, width=sim_env.PANDA_MAX_WIDTH, calls=4)
+    yield from sim_env.lift(env, 0.08)
+    yield from sim_env.hold_still(env)
 
 
 def plug_dropped_from_the_hover_point(env):
@@ -69,9 +71,9 @@ def plug_dropped_from_the_hover_point(env):
         depth, lateral, _ = env.task.tip_state(env)
         if -0.008 < depth < -0.004 and lateral < 0.001:     # hovering over the mouth, aligned
             break
-    yield from st.release(env, width=st.PANDA_MAX_WIDTH, calls=4)
-    yield from st.lift(env, 0.05)
-    yield from st.hold_still(env)
+    yield from sim_env.release(env, width=sim_env.PANDA_MAX_WIDTH, calls=4)
+    yield from sim_env.lift(env, 0.05)
+    yield from sim_env.hold_still(env)
 
 
 def noisy_expert(env, std: float = 0.02, seed: int = 0):
@@ -157,10 +159,10 @@ def main(argv=None) -> int:
     ap.add_argument("--size", type=int, nargs=2, default=(64, 64), metavar=("H", "W"), help="image size for --pixels")
     ap.add_argument("--demos", help="data folder: calls after the release in its recorded demos")
     args = ap.parse_args(argv)
-    seeds = st.parse_episodes(args.seeds)
+    seeds = record_demos.parse_episodes(args.seeds)
     if args.pixels:
         for task in st.TASKS:
-            with st.make_env(task, st.SimConfig(image_size=tuple(args.size))) as env:
+            with st.make_env(task, sim_env.SimConfig(image_size=tuple(args.size))) as env:
                 counts = []
                 for s in seeds:
                     env.reset(s, render=False)
@@ -177,13 +179,13 @@ def main(argv=None) -> int:
     for task, policies in SHORTCUTS.items():
         with st.make_env(task) as env:
             for name, policy in policies.items():
-                wins = [s for s in seeds if st.run_expert(env, s, render=False, policy=policy(env)).success]
+                wins = [s for s in seeds if sim_env.run_expert(env, s, render=False, policy=policy(env)).success]
                 print(f"{task:13s} {name:34s} {len(wins)}/{len(seeds)} succeed  {wins or ''}", flush=True)
     for task in filter(None, args.noisy.split(",")):
         with st.make_env(task) as env:
             won = kept = 0
             for s in seeds:
-                if st.run_expert(env, s, render=False, policy=noisy_expert(env, args.noise, s)).success:
+                if sim_env.run_expert(env, s, render=False, policy=noisy_expert(env, args.noise, s)).success:
                     won += 1
                     kept += persists(env)
             print(f"{task:13s} noisy expert (std {args.noise} rad)       {won}/{len(seeds)} succeed, "

@@ -28,7 +28,7 @@ import torch
 
 import act
 import oracle
-import sim_tasks
+import record_demos
 import storage
 import train
 from tools.future_spread import goals_of
@@ -112,7 +112,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         policy, norm, path = load(args.runs, args.preset, args.task, args.arm, args.seed)
         preset = train.PRESETS[args.preset]
-        episodes = sim_tasks.parse_episodes(args.episodes)
+        episodes = record_demos.parse_episodes(args.episodes)
         demos, _ = train.load_demos(args.data, args.task, episodes, preset)
         manifest = storage.load_manifest(args.data, args.task)
         goals = goals_of(args.task, [manifest["episodes"][str(e)] for e in episodes])

@@ -24,6 +24,7 @@ import torch
 
 import act
 import afm
+import record_demos
 import sim_tasks
 import storage
 import train
@@ -77,7 +78,7 @@ def main(argv: list[str] | None = None) -> int:
         path = os.path.join(train.run_dir(args.runs, args.preset, args.task, args.arm, args.seed), "final.pt")
         policy = train.policy_from_checkpoint(train.load_checkpoint(path, args.arm, args.task, args.preset)).eval()
         manifest = storage.load_manifest(args.data, args.task)
-        episodes = sim_tasks.parse_episodes(args.episodes)
+        episodes = record_demos.parse_episodes(args.episodes)
         missing = [e for e in episodes if not storage.is_verified(manifest["episodes"].get(str(e)))]
         if missing:
             raise ValueError(f"{storage.manifest_path(args.data, args.task)}: no verified demo for episodes "

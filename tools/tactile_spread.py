@@ -25,7 +25,8 @@ import torch
 
 import act
 import oracle
-import sim_tasks
+import record_demos
+import sim_env
 import storage
 import tactile
 import train
@@ -67,7 +68,7 @@ def main(argv: list[str] | None = None) -> int:
             raise ValueError(f"--phases {args.phases}: need at least 2")
         nets, label = trunks(args)
         manifest = storage.load_manifest(args.data, args.task)
-        episodes = sim_tasks.parse_episodes(args.episodes)
+        episodes = record_demos.parse_episodes(args.episodes)
         missing = [e for e in episodes if not storage.is_verified(manifest["episodes"].get(str(e)))]
         if missing:
             raise ValueError(f"{storage.manifest_path(args.data, args.task)}: no verified demo for episodes "
@@ -77,7 +78,7 @@ def main(argv: list[str] | None = None) -> int:
         pixels = {n: [] for n in nets}
         sim = storage.read_episode(storage.episode_path(args.data, args.task, episodes[0],
                                                         manifest["episodes"][str(episodes[0])]), arrays=False)
-        tac_cfg = sim_tasks.SimConfig.from_dict(json.loads(sim["attrs"]["sim_config"])).tactile_config()
+        tac_cfg = sim_env.SimConfig.from_dict(json.loads(sim["attrs"]["sim_config"])).tactile_config()
         blank = {n: tactile.no_contact_image(tac_cfg, side) for n, side in zip(oracle.TACTILE_STREAMS, ("left", "right"))}
         for e in episodes:
             images = storage.read_episode(storage.episode_path(args.data, args.task, e, manifest["episodes"][str(e)]),

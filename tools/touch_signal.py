@@ -25,7 +25,8 @@ import sys
 import numpy as np
 
 import oracle
-import sim_tasks
+import record_demos
+import sim_env
 import storage
 import tactile
 
@@ -78,14 +79,14 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     try:
         manifest = storage.load_manifest(args.data, args.task)
-        episodes = sim_tasks.parse_episodes(args.episodes)
+        episodes = record_demos.parse_episodes(args.episodes)
         rows = [manifest["episodes"].get(str(e)) for e in episodes]
         if any(r is None for r in rows):
             raise ValueError(f"{storage.manifest_path(args.data, args.task)} lacks some of episodes {args.episodes}; "
                              f"record them with {storage.record_hint(args.task, args.episodes)}")
         demos = [storage.read_episode(storage.episode_path(args.data, args.task, e, r), streams=list(SIDES))
                  for e, r in zip(episodes, rows)]
-        cfg = sim_tasks.SimConfig.from_dict(manifest["sim_config"]).tactile_config()
+        cfg = sim_env.SimConfig.from_dict(manifest["sim_config"]).tactile_config()
     except (FileNotFoundError, ValueError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2

@@ -33,7 +33,7 @@ import argparse
 import math
 import os
 from collections import OrderedDict
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 import torch
@@ -49,29 +49,47 @@ IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
 
 
+def why(default, reason: str):
+    """A config field with its default and the reason printed when a run departs from the paper's value."""
+    return field(default=default, metadata={"why": reason})
+
+
 @dataclass
 class ACTConfig:
     chunk_size: int = 50                # action queries; the decoder emits a (B, 50, 8) normalised chunk
     action_dim: int = 8                 # 7 joint targets + gripper width
     state_dim: int = 8                  # qpos: 7 joints + gripper width
-    hidden_dim: int = 512
+    hidden_dim: int = why(512, "transformer cost on CPU (encoder layers, heads, chunk kept)")
     n_heads: int = 8                    # head dim = hidden / heads = 64 (the sqrt(64) of Eq. 6)
     enc_layers: int = 4
-    dec_layers: int = 7
-    dim_feedforward: int = 3200
+    dec_layers: int = why(7, "the public ACT code reads the first decoder layer's output, so its baseline computes "
+                             "one; cheaper on CPU, not the cpu preset (lost on development episodes: "
+                             "reports/recipe/ablation/)")
+    dim_feedforward: int = why(3200, "transformer cost on CPU")
     dropout: float = 0.1
     latent_dim: int = 32                # CVAE latent (baseline only)
     kl_weight: float = 10.0             # baseline only; the AFM family has no KL term (Eq. 12)
     temporal_agg_decay: float = 0.01    # rollout ensemble weight exp(-0.01 * age)
     temporal_agg_weigh_newest: bool = True   # quirk 3: True = paper reading; False = ACT code (oldest weighs most)
     cameras: tuple[str, ...] = ("cam_high",)            # ('cam_high', 'cam_wrist') for insert_tube, lift_can
-    tactile: tuple[str, ...] = ("tac_left", "tac_right")  # first = L, second = R in the AFM family
+    # first = L, second = R in the AFM family
+    tactile: tuple[str, ...] = why(("tac_left", "tac_right"),
+                                   "vision-only ACT (UniVTAC's Table I ablation): no tactile stream is read")
     camera_weights: str | None = None   # torchvision resnet18 state_dict read when a baseline is built; None = random
-    tactile_weights: str | None = None  # a resnet18 state_dict read when a baseline is built (UniVTAC pretrains
-                                        # on contacts: tactile_pretrain.py makes ours); None = random
-    backbone_norm: str = "frozen_bn"    # ResNet-18 normalisation: ACT's FrozenBatchNorm2d, or "group" (GroupNorm)
-    camera_stride: int = 32             # camera trunk output stride: 32 = ResNet-18 (2x2 tokens at 64x64), 16 = 4x4
-    tactile_stride: int = 32            # 32 = ResNet-18, pooled: ONE token per pad (UniVTAC); 16 = a token per cell
+    # a resnet18 state_dict read when a baseline is built (UniVTAC pretrains on contacts: tactile_pretrain.py
+    # makes ours); None = random
+    tactile_weights: str | None = why(None, "the paper's baseline uses UniVTAC's pretrained tactile encoder, whose "
+                                            "weights we do not have: these come from our own contacts "
+                                            "(tactile_pretrain.py; reports/tactile_pretrain/)")
+    # ResNet-18 normalisation: ACT's FrozenBatchNorm2d, or "group" (GroupNorm)
+    backbone_norm: str = why("frozen_bn", "from random weights frozen batch norm normalises nothing; GroupNorm "
+                                          "does (Diffusion Policy), not the cpu preset (reports/recipe/ablation/)")
+    # camera trunk output stride: 32 = ResNet-18 (2x2 tokens at 64x64), 16 = 4x4
+    camera_stride: int = why(32, "64x64 images give ResNet-18 a 2x2 grid; stride 16 (layer4 unstrided) gives 4x4, "
+                                 "not the cpu preset (reports/recipe/ablation/)")
+    # 32 = ResNet-18, pooled: ONE token per pad (UniVTAC); 16 = a token per cell
+    tactile_stride: int = why(32, "a probe of what touch can give: a token per cell of each pad's grid, not one "
+                                  "pooled token (baseline only)")
 
     def __post_init__(self) -> None:
         self.cameras, self.tactile = tuple(self.cameras), tuple(self.tactile)   # JSON round trips give lists
@@ -402,6 +420,15 @@ class ACTPolicy(nn.Module):
     def frozen_modules(self) -> list[nn.Module]:
         """Frozen in the AFM family (paper Sec. III-C): current encoders and the state projection."""
         return [] if self.arm == "act" else [self.current_cams, self.current_tacs, self.state_proj]
+
+    @classmethod
+    def from_checkpoint(cls, ckpt: dict) -> "ACTPolicy":
+        """Rebuild the policy a checkpoint (storage.load_checkpoint) was trained as and load its weights; every
+        weight comes from the checkpoint, so no weights file is read."""
+        afm_cfg = AFMConfig(**ckpt["afm_config"]) if ckpt["afm_config"] else None
+        model = cls(ACTConfig(**ckpt["act_config"]), ckpt["arm"], afm_cfg, read_weights=False)
+        model.load_state_dict(ckpt["model"])
+        return model
 
     @classmethod
     def from_baseline(cls, baseline: "ACTPolicy", arm: str, afm_cfg: AFMConfig | None = None) -> "ACTPolicy":

@@ -25,7 +25,7 @@ from __future__ import annotations
 
 import copy
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import torch
 import torch.nn.functional as F
@@ -54,8 +54,9 @@ class AFMConfig:
     temporal_kernel: int = 5            # Eq. 4 depthwise Conv1d kernel (padding = kernel // 2 = 2)
     route: str = "afm"                  # 'afm' (Eq. 9) or 'ifm' (Eq. 10)
     future_chunk: int = 8               # frames per ResNet call in (a): memory only, same output
-    gate_init: float = 0.0              # the slot gates' initial g (each slot is multiplied by tanh g): the paper's
-                                        # 0 hides every slot at the start; a recipe trial, beyond the paper
+    # the slot gates' initial g (each slot is multiplied by tanh g): the paper's 0 hides every slot at the start
+    gate_init: float = field(default=0.0, metadata={"why": "a recipe trial: slots visible from the first step (the "
+                                                           "paper's gates start at 0)"})
 
     def __post_init__(self) -> None:
         self.anchors = tuple(float(c) for c in self.anchors)

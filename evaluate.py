@@ -38,19 +38,20 @@ from tqdm import tqdm
 
 import act
 import oracle
+import presets
 import record_demos
 import sim_env
 import sim_tasks
+import speedups
 import storage
 import tactile
-import train
 from report import (CONDITION_ARMS, CONDITIONS, CONTROL_NAMES, ORACLE_CONDITIONS, PROVIDERS, TASK_NAMES, TITLES,
                     TOUCH_BLIND, VISION, RolloutResult, append_result, read_results, results_path, split_condition,
                     write_tables)
 
 @dataclass(frozen=True)
 class EvalConfig:
-    preset: str = "cpu"               # train.PRESETS key: image sizes and the runs/<preset>/ checkpoints
+    preset: str = "cpu"               # presets.PRESETS key: image sizes and the runs/<preset>/ checkpoints
     data: str = "data"                # demos: the manifest's reset seeds and the oracle's reference frames
     runs: str = "runs"
     results: str = "results"
@@ -175,15 +176,15 @@ def check_mapping(results_dir: str, data: TaskData, episodes: Sequence[int], pre
 def checkpoint_preset(preset: str, condition: str) -> str:
     """The preset a condition's checkpoint was trained under: a baseline is its preset's `baseline_preset`'s."""
     arm = CONDITION_ARMS[split_condition(condition)[0]]
-    return (train.PRESETS[preset].baseline_preset or preset) if arm == "act" else preset
+    return (presets.PRESETS[preset].baseline_preset or preset) if arm == "act" else preset
 
 
 def checkpoint_path(runs: str, preset: str, task: str, condition: str, seed: int = 0) -> str:
     """RUNS/<preset>/<task>/<arm>[-seed<k>]/final.pt; baselines are seed 0, the vision-only one is act-vision."""
     base = split_condition(condition)[0]
     arm = CONDITION_ARMS[base]
-    folder = train.arm_folder(arm, vision_only=base == VISION)
-    return os.path.join(train.run_dir(runs, checkpoint_preset(preset, condition), task, folder,
+    folder = storage.arm_folder(arm, vision_only=base == VISION)
+    return os.path.join(storage.run_dir(runs, checkpoint_preset(preset, condition), task, folder,
                                       0 if arm == "act" else seed), "final.pt")
 
 
@@ -194,7 +195,7 @@ def check_checkpoint(path: str, condition: str, task: str, preset: str, sim: sim
     with tactile streams unless the condition is the vision-only baseline."""
     base = split_condition(condition)[0]
     arm = CONDITION_ARMS[base]
-    ckpt = train.load_checkpoint(path, arm, task, checkpoint_preset(preset, condition))
+    ckpt = storage.load_checkpoint(path, arm, task, checkpoint_preset(preset, condition))
     if arm != "act" and ckpt.get("seed", 0) != seed:
         raise ValueError(f"{path}: trained with --seed {ckpt.get('seed', 0)}, this evaluation asks for --seed {seed}")
     if bool(ckpt["act_config"]["tactile"]) == (base == VISION):
@@ -211,7 +212,7 @@ def check_checkpoint(path: str, condition: str, task: str, preset: str, sim: sim
     cameras = tuple(sim_tasks.get_task(task).cameras)
     if tuple(ckpt["act_config"]["cameras"]) != cameras:
         raise ValueError(f"{path}: reads cameras {ckpt['act_config']['cameras']}, task {task} gives {list(cameras)}")
-    here = train.demos_digest(manifest, ckpt["data"]["train_episodes"])
+    here = storage.demos_digest(manifest, ckpt["data"]["train_episodes"])
     if ckpt["data"]["demos_sha256"] != here:
         raise ValueError(f"{path}: trained on other demos (its demos sha256 {ckpt['data']['demos_sha256'][:12]} "
                          f"differs from the data's {here[:12]}); retrain it with `python train.py --arm "
@@ -388,7 +389,7 @@ def write_reference_strip(path: str, data_dir: str, task: str, episode: int, pre
     seed = TaskData.load(data_dir, task).seeds([episode], preset)[episode]
     cameras = tuple(sim_tasks.get_task(task).cameras)
     reference = oracle.load_reference(data_dir, task, episode, seed,
-                                      oracle.OracleConfig(n_future=train.PRESETS[preset].afm.n_future), cameras)
+                                      oracle.OracleConfig(n_future=presets.PRESETS[preset].afm.n_future), cameras)
     out = io.BytesIO()
     reference_strip(reference, cameras).save(out, format="PNG")
     storage.atomic_write_bytes(path, out.getvalue())
@@ -423,7 +424,7 @@ def init_worker() -> None:
     # One thread per worker: rollouts run side by side (use --workers = cores), and a result does not depend
     # on --workers (the thread count changes the last bits of oneDNN/MKL kernels; the batch size does not).
     torch.set_num_threads(1)
-    train.keep_freed_memory()
+    speedups.keep_freed_memory()
 
 
 def file_sha12(path: str) -> str:
@@ -452,7 +453,7 @@ def worker_policy(path: str, sha: str) -> tuple[act.ACTPolicy, dict]:
     if hashlib.sha256(data).hexdigest()[:12] != sha:
         raise ValueError(f"{path}: changed while evaluating (sha256 no longer {sha}); rerun evaluate.py")
     ckpt = torch.load(io.BytesIO(data), map_location="cpu", weights_only=False)
-    policy = inference_policy(train.policy_from_checkpoint(ckpt))
+    policy = inference_policy(act.ACTPolicy.from_checkpoint(ckpt))
     stats = {k: np.asarray(v, np.float32) for k, v in ckpt["norm"].items()}
     _WORKER["policy"] = ((path, sha), policy, stats)
     return policy, stats
@@ -579,7 +580,7 @@ def plan_future(condition: str, data: TaskData, episodes: Sequence[int], train_e
         extra = {"shift": cfg.tactile_shift} if provider == "tactile-shift" else {}
         plans = {e: {"provider": provider, **extra} for e in episodes}
     else:
-        pool = next((list(s) for s in train.split_episodes(data.task).values() if set(episodes) <= set(s)), episodes)
+        pool = next((list(s) for s in presets.split_episodes(data.task).values() if set(episodes) <= set(s)), episodes)
         donors = oracle.derangement(pool)
         donor_seeds = data.seeds(sorted({donors[e] for e in episodes}), cfg.preset)
         plans = {e: {"provider": provider, "donor": donors[e], "donor_seed": donor_seeds[donors[e]]} for e in episodes}
@@ -604,8 +605,8 @@ def record_plans(results_dir: str, task: str, provider: str, plans: dict[int, di
 
 def plan_task(task: str, conditions: Sequence[str], episodes: Sequence[int], cfg: EvalConfig) -> list[Job]:
     """Every check for one task, then one job per (condition, episode); finished ones get record=False."""
-    preset = train.PRESETS[cfg.preset]
-    sim = train.sim_config(preset)
+    preset = presets.PRESETS[cfg.preset]
+    sim = presets.sim_config(preset)
     data = TaskData.load(cfg.data, task)         # read once, handed to every check and plan below
     data.check_sim(sim)
     mapping = check_mapping(cfg.results, data, episodes, cfg.preset)
@@ -661,7 +662,7 @@ def evaluate(tasks: Sequence[str], conditions: Sequence[str], episodes: Sequence
     episodes of `split` (eval: 50-99). Returns the rollouts recorded now.
     """
     jobs = [j for task in tasks for j in plan_task(
-        task, conditions, list(train.split_episodes(task)[split] if episodes is None else episodes), cfg)]
+        task, conditions, list(presets.split_episodes(task)[split] if episodes is None else episodes), cfg)]
     if cfg.gif:   # the first episode of the first condition (replayed, not re-recorded, if already done)
         jobs[0] = dataclasses.replace(jobs[0], gif=cfg.gif, gif_scale=cfg.gif_scale)
     todo = [j for j in jobs if j.record or j.gif]
@@ -701,7 +702,7 @@ def bench(tasks: Sequence[str], conditions: Sequence[str], episodes: Sequence[in
                          "success": sum(r.success for r in ran), "calls": calls, "seconds": wall,
                          "calls_per_s": calls / wall, "rollouts_per_hour": 3600 * len(ran) / wall})
     log(f"evaluate.py --bench: preset {cfg.preset}, tasks {','.join(tasks)}, episodes {compact(episodes)}"
-        + (f", --max-calls {cfg.max_calls}" if cfg.max_calls else "") + f", on {train.machine()}")
+        + (f", --max-calls {cfg.max_calls}" if cfg.max_calls else "") + f", on {speedups.machine()}")
     log(f"{'condition':<13}{'workers':>8}{'envs':>6}{'rollouts':>10}{'success':>9}{'calls':>7}{'seconds':>9}"
         f"{'calls/s':>9}{'rollouts/h':>12}")
     for r in rows:
@@ -771,7 +772,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--split", default="eval", choices=("train", "dev", "eval"),
                         help="eval: 50-99 (the tables); dev: 100-119 (+40-49 Put Shelf) for recipe choices; "
                              "train: the training seeds. Other than eval, results go to RESULTS/<split>/")
-    parser.add_argument("--preset", default=EvalConfig.preset, choices=sorted(train.PRESETS))
+    parser.add_argument("--preset", default=EvalConfig.preset, choices=sorted(presets.PRESETS))
     parser.add_argument("--data", default=EvalConfig.data, help="demo folder (manifest seeds, oracle frames)")
     parser.add_argument("--runs", default=EvalConfig.runs, help="checkpoints: RUNS/<preset>/<task>/<arm>/final.pt")
     parser.add_argument("--results", default=EvalConfig.results, help="folder of <task>/<condition>.jsonl files")
@@ -811,7 +812,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                              f"could succeed; use at least {dwell}")
         if args.fig2:
             episode = (record_demos.parse_episodes(args.episodes) if args.episodes
-                       else list(train.split_episodes(tasks[0])["eval"]))[0]
+                       else list(presets.split_episodes(tasks[0])["eval"]))[0]
             write_reference_strip(args.fig2, args.data, tasks[0], episode, args.preset)
             print(f"wrote {args.fig2} ({tasks[0]}, episode {episode})")
             return 0
@@ -828,7 +829,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         episodes = record_demos.parse_episodes(args.episodes) if args.episodes else None
         if args.bench:
             bench(tasks, conditions,
-                  episodes or list(train.split_episodes(tasks[0])[args.split])[:8], cfg)
+                  episodes or list(presets.split_episodes(tasks[0])[args.split])[:8], cfg)
             return 0
         evaluate(tasks, conditions, episodes, cfg, split=args.split)
         print(open(os.path.join(results, "table1.md")).read())

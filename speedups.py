@@ -7,14 +7,11 @@ from __future__ import annotations
 import ctypes
 import os
 import platform
-from typing import TYPE_CHECKING
 
 import torch
 
 import act
-
-if TYPE_CHECKING:
-    from train import Preset
+from presets import Preset
 
 
 def conv_weights_in_run_layout(model: act.ACTPolicy, optimizer: torch.optim.Optimizer, preset: Preset) -> None:

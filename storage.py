@@ -11,7 +11,9 @@ A manifest row is a demo only when it is a replay-verified success
 (`is_verified`); its `sha256` pins the file's bytes. Files are written
 atomically (`atomic_write`) and without HDF5 timestamps, so the same content
 gives the same bytes and the same sha256. It imports no other module of the
-project: every other module may import it.
+project: every other module may import it. The runs' layout and checkpoint files are here too:
+
+    RUNS/<preset>/<task>/<arm>[-seed<k>]/   final.pt, resume.pt (torch), log.jsonl
 """
 from __future__ import annotations
 
@@ -23,6 +25,7 @@ from typing import Callable, Sequence
 
 import h5py
 import numpy as np
+import torch
 
 
 def atomic_write(path: str, write: Callable[[str], None]) -> None:
@@ -201,3 +204,49 @@ def read_arrays(path: str) -> dict[str, np.ndarray]:
     except (OSError, KeyError) as err:
         raise ValueError(f"{path}: unreadable or truncated HDF5 ({str(err).splitlines()[0]}); delete it and "
                          "make it again") from None
+
+
+# ----------------------------------------------------------------------------- runs and checkpoints
+
+def run_dir(runs: str, preset: str, task: str, arm: str, seed: int = 0) -> str:
+    """RUNS/<preset>/<task>/<arm>, or <arm>-seed<k> for a stage seed k other than 0."""
+    return os.path.join(runs, preset, task, arm if seed == 0 else f"{arm}-seed{seed}")
+
+
+def arm_folder(arm: str, vision_only: bool = False) -> str:
+    """A run's folder name: the arm's, and act-vision for a baseline trained without tactile streams."""
+    return "act-vision" if arm == "act" and vision_only else arm
+
+
+def demos_digest(manifest: dict, episodes) -> str:
+    """sha256 over the (episode, file sha256) rows of `episodes`: the demos a checkpoint was trained on.
+
+    Recording other episodes later (the evaluation oracles, say) leaves it unchanged.
+    """
+    try:
+        rows = [(int(e), manifest["episodes"][str(e)]["sha256"]) for e in sorted(episodes)]
+    except KeyError as err:
+        raise ValueError(f"manifest of {manifest.get('task')!r} has no demo for episode {err}; "
+                         + record_hint(manifest.get("task", "TASK"), str(err).strip("'"),
+                                             sim_config=manifest.get("sim_config"))) from None
+    return hashlib.sha256(json.dumps(rows).encode()).hexdigest()
+
+
+def save_checkpoint(obj: dict, path: str) -> None:
+    """torch.save, atomically (a checkpoint: train.py's meta and state dicts)."""
+    atomic_write(path, lambda tmp: torch.save(obj, tmp))
+
+
+def load_checkpoint(path: str, arm: str | None = None, task: str | None = None, preset: str | None = None) -> dict:
+    """torch.load with a one-line refusal for a missing file or one of another arm / task / preset."""
+    if not os.path.isfile(path):
+        raise FileNotFoundError(f"{path}: no checkpoint; train it with `python train.py --arm {arm or 'ARM'} "
+                                f"--task {task or 'TASK'} --preset {preset or 'PRESET'}`")
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=False)
+    except Exception as err:  # a truncated or foreign file: torch raises several types
+        raise ValueError(f"{path}: unreadable checkpoint ({str(err).splitlines()[0]}); delete it and retrain") from None
+    for key, want in (("arm", arm), ("task", task), ("preset", preset)):
+        if want is not None and ckpt.get(key) != want:
+            raise ValueError(f"{path}: checkpoint is for {key} {ckpt.get(key)!r}, not {want!r}")
+    return ckpt

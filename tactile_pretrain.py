@@ -9,6 +9,7 @@ trunk learned to keep: this module teaches it where and how an object presses be
 
     python tactile_pretrain.py data  --out data/contacts [--images 64000] [--workers 2]   # the contact set
     python tactile_pretrain.py train --data data/contacts --out runs/tactile/contacts.pth  # the weights
+    python tactile_pretrain.py gallery --data data/contacts --out contacts.png              # a row per class
     python train.py --arm act --set act.tactile_weights=runs/tactile/contacts.pth           # use them
 
 1. The data set (`generate`): the left pad of the low-poly Panda (tactile.py's sensor, the cpu preset's
@@ -44,6 +45,7 @@ import pybullet as p
 import torch
 import torch.nn.functional as F
 import torchvision
+from PIL import Image
 from torch import Tensor, nn
 from tqdm import tqdm
 
@@ -649,6 +651,20 @@ def pretrain(data_dir: str, out: str, cfg: PretrainConfig = PretrainConfig(), re
     return result
 
 
+def write_gallery(data_dir: str, path: str, per_class: int = 8, scale: int = 3) -> None:
+    """A PNG of the data set: a row per class (CONTACT_CLASSES order), its first `per_class` images of shard 0
+    (nearest-upscaled)."""
+    data = load_dataset(data_dir, [0])
+    rows = []
+    for k in range(len(CONTACT_CLASSES)):
+        picks = np.flatnonzero(data["label"] == k)[:per_class]
+        tiles = [np.kron(data["image"][i], np.ones((scale, scale, 1), np.uint8)) for i in picks]
+        tiles += [np.full_like(tiles[0], 255)] * (per_class - len(tiles))
+        rows.append(np.concatenate(tiles, axis=1))
+    image = Image.fromarray(np.concatenate(rows, axis=0))
+    storage.atomic_write(path, lambda tmp: image.save(tmp, format="PNG", optimize=True))
+
+
 # ----------------------------------------------------------------------------- command line
 
 def parse_args(argv=None) -> argparse.Namespace:
@@ -669,6 +685,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     t.add_argument("--seed", type=int, default=PretrainConfig.seed)
     t.add_argument("--resume", action="store_true", help="continue from OUT.resume.pt")
     t.add_argument("--report", default=None, help="also write the held-out figures (JSON) here")
+    g = sub.add_parser("gallery", help="a PNG of the data set: a row of images per class")
+    g.add_argument("--data", default="data/contacts")
+    g.add_argument("--out", default="contacts.png")
     return ap.parse_args(argv)
 
 
@@ -681,6 +700,9 @@ def main(argv=None) -> int:
                 raise ValueError(f"--workers {args.workers} must be >= 1 and --seed {args.seed} >= 0")
             generate(args.out, ContactConfig(images=args.images, shard=args.shard, seed=args.seed,
                                              tactile_size=tuple(args.tactile_size)), args.workers)
+        elif args.command == "gallery":
+            write_gallery(args.data, args.out)
+            print(f"wrote {args.out}: rows {', '.join(CLASS_NAMES)}")
         else:
             if args.epochs < 1 or args.seed < 0:
                 raise ValueError(f"--epochs {args.epochs} must be >= 1 and --seed {args.seed} >= 0")

@@ -9,10 +9,9 @@ Two stages, both here so a reader sees the whole protocol in one file:
    checkpoint, current encoders and state projection frozen, trained with the
    masked action L1 of Eq. 12 for a fixed optimiser budget.
 
-Presets: `paper` holds every number of the paper; `cpu` (the default) keeps
-the architecture and protocol and scales what a 2-core laptop cannot afford;
-`smoke` is tiny, for tests. Every field where a preset differs from `paper`
-is printed when a run starts.
+The numbers come from presets.py (`paper`, `cpu` the default, `smoke`); every
+field where a preset differs from `paper` is printed with its reason when a
+run starts.
 
 Several processes: `torchrun --nproc_per_node 2 train.py ...` (DDP: gloo on
 CPU, NCCL on GPU); the effective batch of the preset is kept by dividing the
@@ -41,8 +40,8 @@ import torch.distributed as dist
 import act
 import afm
 import oracle
+import presets
 import record_demos
-import sim_env
 import sim_tasks
 import storage
 from speedups import conv_weights_in_run_layout, keep_freed_memory, machine
@@ -51,156 +50,6 @@ TASK_NAMES = tuple(sim_tasks.TASKS)   # registered in the paper's Table 1 row or
 ARMS = act.ARMS                        # act = UniVTAC-ACT*, then the AFM family
 
 
-DEV_EPISODES = list(range(100, 120))   # not in the paper: every task's development episodes for recipe choices
-
-
-def split_episodes(task: str) -> dict[str, list[int]]:
-    """Sec. IV-A: Put Shelf trains on 0-39 (40-49 dev); the others on 0-49; all evaluate on 50-99.
-
-    Our addition: episodes 100-119 are every task's development split (Put Shelf's also keeps 40-49), so
-    that recipes and settings are chosen without touching the evaluation episodes 50-99.
-    """
-    if task == "put_shelf":
-        return {"train": list(range(0, 40)), "dev": list(range(40, 50)) + DEV_EPISODES, "eval": list(range(50, 100))}
-    return {"train": list(range(0, 50)), "dev": DEV_EPISODES, "eval": list(range(50, 100))}
-
-
-# ----------------------------------------------------------------------------- presets
-
-@dataclass(frozen=True)
-class Preset:
-    """Every number of the protocol. Defaults are the paper's (Sec. III-C, IV-D).
-
-    The model's numbers live in its own configs under their own names (`act` is an act.ACTConfig, `afm` an
-    afm.AFMConfig, both with the paper's defaults); `act.cameras` and `afm.route` are filled per task and arm.
-    """
-    name: str = "paper"
-    # demos: must equal the recorded data's SimConfig (sizes defined once, in sim_env.PRESET_SIZES)
-    image_size: tuple[int, int] = sim_env.PRESET_SIZES["paper"][0]
-    tactile_size: tuple[int, int] = sim_env.PRESET_SIZES["paper"][1]
-    act: act.ACTConfig = field(default_factory=act.ACTConfig)      # Sec. III-C: chunk 50, hidden 512, 8 heads, ...
-    afm: afm.AFMConfig = field(default_factory=afm.AFMConfig)      # Sec. III-A/B: N = 100 future frames, 12 slots
-    augment_shift: int = 0           # baseline training only: random shift of each camera image by up to this many
-                                     # pixels (DrQ: replicate-pad, random crop back); 0 = off, as the paper
-    train_future_encoders: bool = True   # paper: the future ResNet-18s train; False freezes them at their
-                                         # baseline copies, so their features are computed once per demo frame
-    # baseline UniVTAC-ACT* (UniVTAC's ACT config): constant lr, AdamW
-    act_steps: int = 4000
-    act_batch: int = 64
-    act_lr: float = 1e-5
-    act_wd: float = 1e-4
-    # AFM family (Sec. IV-D)
-    afm_steps: int = 2000
-    micro_batch: int = 1
-    effective_batch: int = 16        # micro 1 x accumulation 8 x 2 GPUs
-    lr: float = 1e-5
-    weight_decay: float = 1e-4
-    gate_lr: float = 1e-3            # gate parameters, no weight decay
-    min_lr: float = 1e-6             # cosine annealing floor
-    clip: float = 1.0
-    diag_every: int = 100
-    ckpt_every: int = 500
-    baseline_preset: str | None = None   # the preset whose trained baseline the AFM family starts from (None:
-                                         # this one); a preset that only re-runs the AFM stage names another
-    afm_every_goal: bool = False     # a positive control only, beyond the paper: the AFM stage trains on every
-                                     # goal of each training scene (record_demos.episode_reset), the baseline on
-                                     # the scenes' own goals
-
-    def validate(self) -> None:
-        """The model configs validate themselves when built; what is left is the protocol's own numbers."""
-        if self.augment_shift < 0 or 2 * self.augment_shift >= min(self.image_size):
-            raise ValueError(f"preset {self.name}: augment_shift={self.augment_shift} must be >= 0 and less than "
-                             f"half the image size {self.image_size}")
-        if self.effective_batch % self.micro_batch:
-            raise ValueError(f"preset {self.name}: effective_batch={self.effective_batch} is not a multiple "
-                             f"of micro_batch={self.micro_batch}")
-
-
-PAPER = Preset()
-# 2-core laptop: same protocol; smaller frames and width, smaller step
-# budgets (their cost: reports/speed/), and the baseline recipe
-# chosen on development episodes of Put Shelf and Insert Hole
-# (reports/recipe/ablation/): batch 32 x 1800 steps, ACT's frozen batch norm
-# and seven decoder layers kept (GroupNorm and one decoder layer each won
-# on Put Shelf and lost on Insert Hole).
-CPU = dataclasses.replace(
-    PAPER, name="cpu", image_size=sim_env.PRESET_SIZES["cpu"][0], tactile_size=sim_env.PRESET_SIZES["cpu"][1],
-    act=act.ACTConfig(hidden_dim=128, dim_feedforward=512),
-    train_future_encoders=False, act_steps=1800, act_batch=32, act_lr=1e-4, afm_steps=500, micro_batch=16,
-    lr=1e-4, gate_lr=4e-3, diag_every=50, ckpt_every=100)
-PRESETS: dict[str, Preset] = {
-    "paper": PAPER,
-    "cpu": CPU,
-    # the cpu preset with the paper's AFM-stage budget (Sec. IV-D: 2000 steps, lr 1e-5, gate lr 1e-3,
-    # checkpoints every 500), from the cpu preset's baseline: the checkpoint the cpu AFM family starts from
-    "cpu_afm2000": dataclasses.replace(
-        CPU, name="cpu_afm2000", afm_steps=PAPER.afm_steps, lr=PAPER.lr, gate_lr=PAPER.gate_lr,
-        ckpt_every=PAPER.ckpt_every, baseline_preset="cpu"),
-    # tests only: seconds per run
-    "smoke": dataclasses.replace(
-        PAPER, name="smoke", image_size=sim_env.PRESET_SIZES["smoke"][0],
-        tactile_size=sim_env.PRESET_SIZES["smoke"][1],
-        act=act.ACTConfig(chunk_size=10, hidden_dim=32, n_heads=2, enc_layers=1, dec_layers=1, dim_feedforward=64,
-                          dropout=0.0, latent_dim=8),
-        afm=afm.AFMConfig(n_future=4, future_chunk=2), act_steps=4, act_batch=2, afm_steps=4, micro_batch=1,
-        effective_batch=2, diag_every=2, ckpt_every=2),
-}
-
-
-WHY = {  # printed beside each deviation when a run starts; the measurements behind them: reports/recipe/
-    "image_size": "rendering and ResNet cost on CPU",
-    "tactile_size": "rendering and ResNet cost on CPU",
-    "act.hidden_dim": "transformer cost on CPU (encoder layers, heads, chunk kept)",
-    "act.dim_feedforward": "transformer cost on CPU",
-    "act.dec_layers": "the public ACT code reads the first decoder layer's output, so its baseline computes one; "
-                      "cheaper on CPU, not the cpu preset (lost on development episodes: reports/recipe/ablation/)",
-    "act.backbone_norm": "from random weights frozen batch norm normalises nothing; GroupNorm does (Diffusion "
-                         "Policy), not the cpu preset (reports/recipe/ablation/)",
-    "act.camera_stride": "64x64 images give ResNet-18 a 2x2 grid; stride 16 (layer4 unstrided) gives 4x4, "
-                         "not the cpu preset (reports/recipe/ablation/)",
-    "train_future_encoders": "their backward dominates AFM cost; frozen copies are encoded once per frame (the "
-                             "two-camera tasks' fusion MLP still trains where a future is read)",
-    "act_steps": "CPU budget: 1800 x 32 samples (the paper's 4000 x 64)",
-    "act_batch": "CPU budget: chosen on development episodes (reports/recipe/ablation/)",
-    "act_lr": "backbones start random here (no pretrained weights offline) and train fewer steps",
-    "afm_steps": "CPU budget",
-    "micro_batch": "memory only: the effective batch is unchanged",
-    "lr": "4x fewer steps than the paper",
-    "gate_lr": "4x fewer steps: lets the gates travel as far as in the paper's 2000 steps",
-    "augment_shift": "from-scratch encoders on 40-50 demos overfit; random shift is DrQ's and Diffusion Policy's "
-                     "remedy (training only; cameras, not tactile pads; off in the AFM family, whose current "
-                     "encoders are frozen and cached)",
-    "baseline_preset": "re-runs only the AFM stage, from that preset's baseline checkpoint",
-    "act.tactile": "vision-only ACT (UniVTAC's Table I ablation): no tactile stream is read",
-    "act.tactile_weights": "the paper's baseline uses UniVTAC's pretrained tactile encoder, whose weights we do not "
-                           "have: these come from our own contacts (tactile_pretrain.py; reports/tactile_pretrain/)",
-    "act.tactile_stride": "a probe of what touch can give: a token per cell of each pad's grid, not one pooled "
-                          "token (baseline only)",
-    "afm.gate_init": "a recipe trial: slots visible from the first step (the paper's gates start at 0)",
-    "afm_every_goal": "a recipe trial on the control: one scene with every goal, so only the future tells the "
-                      "training demos apart (with one goal per scene a goal-blind policy fits them as well)",
-    "diag_every": "shorter run",
-    "ckpt_every": "shorter run, resumable more often",
-}
-NESTED = ("act", "afm")   # Preset fields that are model configs: their fields are named act.<field>, afm.<field>
-
-
-def flat_fields(preset: Preset) -> dict[str, object]:
-    """Every number of the preset by name: its own fields, and act.<field> / afm.<field> of the model configs."""
-    out = {}
-    for f in dataclasses.fields(preset):
-        value = getattr(preset, f.name)
-        if f.name in NESTED:
-            out |= {f"{f.name}.{g.name}": getattr(value, g.name) for g in dataclasses.fields(value)}
-        elif f.name != "name":
-            out[f.name] = value
-    return out
-
-
-def deviations(preset: Preset) -> dict[str, tuple]:
-    """{field: (paper value, preset value)} for every field where the preset departs from the paper."""
-    paper = flat_fields(PAPER)
-    return {name: (paper[name], value) for name, value in flat_fields(preset).items() if paper[name] != value}
 
 
 # ----------------------------------------------------------------------------- demos
@@ -238,24 +87,10 @@ def variants_digest(data_dir: str, task: str, scenes: list[int], variants: list[
         raise ValueError(f"{storage.manifest_path(data_dir, task)}: goal variant(s) {moved} were recorded from "
                          "another seed than their scene (an expert retry); delete them and record again, or "
                          "leave afm_every_goal off")
-    return demos_digest(manifest, scenes)
+    return storage.demos_digest(manifest, scenes)
 
 
-def demos_digest(manifest: dict, episodes) -> str:
-    """sha256 over the (episode, file sha256) rows of `episodes`: the demos a checkpoint was trained on.
-
-    Recording other episodes later (the evaluation oracles, say) leaves it unchanged.
-    """
-    try:
-        rows = [(int(e), manifest["episodes"][str(e)]["sha256"]) for e in sorted(episodes)]
-    except KeyError as err:
-        raise ValueError(f"manifest of {manifest.get('task')!r} has no demo for episode {err}; "
-                         + storage.record_hint(manifest.get("task", "TASK"), str(err).strip("'"),
-                                             sim_config=manifest.get("sim_config"))) from None
-    return hashlib.sha256(json.dumps(rows).encode()).hexdigest()
-
-
-def load_demos(data_dir: str, task: str, episodes, preset: Preset) -> tuple[list[Demo], str]:
+def load_demos(data_dir: str, task: str, episodes, preset: presets.Preset) -> tuple[list[Demo], str]:
     """Load the given episodes' verified demos; returns (demos, their `demos_digest`).
 
     The data's recorded SimConfig must match the preset's image sizes: demos,
@@ -283,7 +118,7 @@ def load_demos(data_dir: str, task: str, episodes, preset: Preset) -> tuple[list
         f = storage.read_episode(path)
         loaded.append(Demo(e, f["qpos"].astype(np.float32), f["images"], f["action_calls"].astype(np.float32),
                            int(f["attrs"]["frame_every"])))
-    return loaded, demos_digest(manifest, episodes)
+    return loaded, storage.demos_digest(manifest, episodes)
 
 
 def _tactile_size(sim: dict) -> list:
@@ -435,7 +270,7 @@ class Stage:
     augment_shift: int               # random camera shift (px); the baseline's only (AFM: frozen, cached)
 
 
-def stage(preset: Preset, arm: str, steps: int | None = None) -> Stage:
+def stage(preset: presets.Preset, arm: str, steps: int | None = None) -> Stage:
     """The stage `arm` trains in under `preset` (`steps` overrides the preset's budget)."""
     if arm == "act":
         return Stage(arm, steps or preset.act_steps, preset.act_batch, preset.act_batch, preset.act_lr,
@@ -452,11 +287,11 @@ def cameras_of(task: str) -> tuple[str, ...]:
     return tuple(sim_tasks.get_task(task).cameras)
 
 
-def act_config(preset: Preset, task: str) -> act.ACTConfig:
+def act_config(preset: presets.Preset, task: str) -> act.ACTConfig:
     return dataclasses.replace(preset.act, cameras=cameras_of(task))
 
 
-def afm_config(preset: Preset, arm: str) -> afm.AFMConfig:
+def afm_config(preset: presets.Preset, arm: str) -> afm.AFMConfig:
     return dataclasses.replace(preset.afm, route=act.ROUTE_OF_ARM[arm])
 
 
@@ -499,27 +334,13 @@ def code_version() -> str:
     return digest.hexdigest()[:12]
 
 
-def run_dir(runs: str, preset: str, task: str, arm: str, seed: int = 0) -> str:
-    """RUNS/<preset>/<task>/<arm>, or <arm>-seed<k> for a stage seed k other than 0."""
-    return os.path.join(runs, preset, task, arm if seed == 0 else f"{arm}-seed{seed}")
-
-
-def arm_folder(arm: str, vision_only: bool = False) -> str:
-    """A run's folder name: the arm's, and act-vision for a baseline trained without tactile streams."""
-    return "act-vision" if arm == "act" and vision_only else arm
-
-
-def baseline_path(runs: str, preset: Preset, task: str) -> str:
+def baseline_path(runs: str, preset: presets.Preset, task: str) -> str:
     """The baseline checkpoint every AFM-family run of `preset` starts from, whatever its own seed: the
     seed-0 baseline of `baseline_preset` (default: of `preset` itself)."""
-    return os.path.join(run_dir(runs, preset.baseline_preset or preset.name, task, "act"), "final.pt")
+    return os.path.join(storage.run_dir(runs, preset.baseline_preset or preset.name, task, "act"), "final.pt")
 
 
-def save_checkpoint(obj: dict, path: str) -> None:
-    storage.atomic_write(path, lambda tmp: torch.save(obj, tmp))
-
-
-def checkpoint_meta(arm: str, task: str, preset: Preset, step: int, model: act.ACTPolicy, norm: dict,
+def checkpoint_meta(arm: str, task: str, preset: presets.Preset, step: int, model: act.ACTPolicy, norm: dict,
                     demos_sha: str, episodes, baseline_sha: str | None, seed: int = 0) -> dict:
     """What every checkpoint carries so evaluate.py can refuse a mismatched one (and, for the AFM
     family, the sha256 of the baseline checkpoint it was initialised from; for a baseline built from
@@ -533,30 +354,6 @@ def checkpoint_meta(arm: str, task: str, preset: Preset, step: int, model: act.A
             "weights_sha256": {path: storage.file_sha256(path) for path in (model.cfg.camera_weights,
                                                                            model.cfg.tactile_weights)
                                if path and arm == "act"}}
-
-
-def load_checkpoint(path: str, arm: str | None = None, task: str | None = None, preset: str | None = None) -> dict:
-    """torch.load with a one-line refusal for a missing file or one of another arm / task / preset."""
-    if not os.path.isfile(path):
-        raise FileNotFoundError(f"{path}: no checkpoint; train it with `python train.py --arm {arm or 'ARM'} "
-                                f"--task {task or 'TASK'} --preset {preset or 'PRESET'}`")
-    try:
-        ckpt = torch.load(path, map_location="cpu", weights_only=False)
-    except Exception as err:  # a truncated or foreign file: torch raises several types
-        raise ValueError(f"{path}: unreadable checkpoint ({str(err).splitlines()[0]}); delete it and retrain") from None
-    for key, want in (("arm", arm), ("task", task), ("preset", preset)):
-        if want is not None and ckpt.get(key) != want:
-            raise ValueError(f"{path}: checkpoint is for {key} {ckpt.get(key)!r}, not {want!r}")
-    return ckpt
-
-
-def policy_from_checkpoint(ckpt: dict) -> act.ACTPolicy:
-    """Rebuild the policy a checkpoint was trained as and load its weights."""
-    cfg = act.ACTConfig(**ckpt["act_config"])
-    afm_cfg = afm.AFMConfig(**ckpt["afm_config"]) if ckpt["afm_config"] else None
-    model = act.ACTPolicy(cfg, ckpt["arm"], afm_cfg, read_weights=False)   # every weight comes from ckpt
-    model.load_state_dict(ckpt["model"])
-    return model
 
 
 # ----------------------------------------------------------------------------- the loop
@@ -615,49 +412,49 @@ class Run:
     baseline_sha: str | None         # sha256 of the baseline checkpoint (AFM family), recorded in every checkpoint
 
 
-def run_paths(runs: str, preset: Preset, task: str, st: Stage, seed: int = 0) -> Run:
-    out_dir = run_dir(runs, preset.name, task, arm_folder(st.arm, vision_only=not preset.act.tactile), seed)
+def run_paths(runs: str, preset: presets.Preset, task: str, st: Stage, seed: int = 0) -> Run:
+    out_dir = storage.run_dir(runs, preset.name, task, storage.arm_folder(st.arm, vision_only=not preset.act.tactile), seed)
     base = baseline_path(runs, preset, task)
     sha = storage.file_sha256(base) if st.from_baseline and os.path.isfile(base) else None
     return Run(out_dir, os.path.join(out_dir, "final.pt"), os.path.join(out_dir, "resume.pt"),
                os.path.join(out_dir, "log.jsonl"), base, sha)
 
 
-def already_trained(run: Run, st: Stage, task: str, preset: Preset, episodes: list[int]) -> bool:
+def already_trained(run: Run, st: Stage, task: str, preset: presets.Preset, episodes: list[int]) -> bool:
     """--resume skips a run whose final.pt reached the requested step from the current baseline and demos."""
     if not os.path.isfile(run.final):
         return False
-    trained = load_checkpoint(run.final, st.arm, task, preset.name)
+    trained = storage.load_checkpoint(run.final, st.arm, task, preset.name)
     return (trained["step"] == st.steps and trained.get("baseline_sha256") == run.baseline_sha
             and trained["data"]["train_episodes"] == episodes)
 
 
-def build_policy(st: Stage, task: str, preset: Preset, run: Run, demos_sha: str, norm: dict
+def build_policy(st: Stage, task: str, preset: presets.Preset, run: Run, demos_sha: str, norm: dict
                  ) -> tuple[act.ACTPolicy, dict]:
     """A fresh baseline, or an AFM-family policy initialised from the baseline checkpoint (whose
     normalisation statistics it keeps); returns (policy, normalisation). demos_sha: the demos the baseline
     must have been trained on."""
     if not st.from_baseline:
         return act.ACTPolicy(act_config(preset, task), st.arm), norm
-    base = load_checkpoint(run.baseline, "act", task, preset.baseline_preset or preset.name)
+    base = storage.load_checkpoint(run.baseline, "act", task, preset.baseline_preset or preset.name)
     if base["data"]["demos_sha256"] != demos_sha:
         raise ValueError(f"{run.baseline}: baseline was trained on other demos (demos_sha256 differs); "
                          f"retrain it with `python train.py --arm act --task {task} --preset "
                          f"{preset.baseline_preset or preset.name}`")
-    model = act.ACTPolicy.from_baseline(policy_from_checkpoint(base), st.arm, afm_config(preset, st.arm))
+    model = act.ACTPolicy.from_baseline(act.ACTPolicy.from_checkpoint(base), st.arm, afm_config(preset, st.arm))
     if st.frozen_future_encoders:
         for backbone in model.future.encoders.backbones():      # the ResNet-18s; the camera fusion MLP trains
             backbone.requires_grad_(False)
     return model, {k: np.asarray(v, np.float32) for k, v in base["norm"].items()}
 
 
-def restore(run: Run, st: Stage, task: str, preset: Preset, model: act.ACTPolicy, optimizer, scheduler,
+def restore(run: Run, st: Stage, task: str, preset: presets.Preset, model: act.ACTPolicy, optimizer, scheduler,
             log, episodes: list[int]) -> int:
     """With --resume, load resume.pt (model, optimizer, schedule) and return its step; else 0."""
     if not os.path.isfile(run.resume):
         log(f"--resume: no {run.resume} yet, starting from step 0")
         return 0
-    state = load_checkpoint(run.resume, st.arm, task, preset.name)
+    state = storage.load_checkpoint(run.resume, st.arm, task, preset.name)
     if state.get("baseline_sha256") != run.baseline_sha:
         raise ValueError(f"{run.resume}: started from another baseline checkpoint than {run.baseline}; "
                          "delete it (or run without --resume) to train from the current baseline")
@@ -675,7 +472,7 @@ def restore(run: Run, st: Stage, task: str, preset: Preset, model: act.ACTPolicy
     return state["step"]
 
 
-def train(arm: str, task: str, preset: Preset, data_dir: str, runs: str, seed: int = 0, steps: int | None = None,
+def train(arm: str, task: str, preset: presets.Preset, data_dir: str, runs: str, seed: int = 0, steps: int | None = None,
           resume: bool = False, episodes=None, log=None) -> str:
     """Train one arm on one task (on `episodes`, default its training split); returns the final checkpoint path."""
     log = log or functools.partial(print, flush=True)
@@ -686,7 +483,7 @@ def train(arm: str, task: str, preset: Preset, data_dir: str, runs: str, seed: i
                          f"{preset.baseline_preset}`")
     run = run_paths(runs, preset, task, st, seed)
     os.makedirs(run.out_dir, exist_ok=True)
-    scenes = [int(e) for e in (split_episodes(task)["train"] if episodes is None else episodes)]
+    scenes = [int(e) for e in (presets.split_episodes(task)["train"] if episodes is None else episodes)]
     episodes = goal_variants(task, scenes) if preset.afm_every_goal and st.from_baseline else scenes
     if resume and already_trained(run, st, task, preset, episodes):
         log(f"[{arm} {task}] {run.final} is already trained to step {st.steps}: nothing to resume")
@@ -705,7 +502,7 @@ def train(arm: str, task: str, preset: Preset, data_dir: str, runs: str, seed: i
                              episodes=episodes, baseline_sha=run.baseline_sha, seed=seed)
     fit(st, preset, model, optimizer, scheduler, demos, norm, seed, start, dd, run, meta, log, task)
     if dd.main:
-        save_checkpoint(meta(step=st.steps) | {"model": model.state_dict()}, run.final)
+        storage.save_checkpoint(meta(step=st.steps) | {"model": model.state_dict()}, run.final)
         log(f"[{arm} {task}] wrote {run.final}")
     if dd.world > 1:
         dist.barrier()
@@ -746,7 +543,7 @@ def step_batches(st: Stage, model: act.ACTPolicy, demos: list[Demo], norm: dict,
                                    feed.encoded, feed.current, shift), dd.device)
 
 
-def fit(st: Stage, preset: Preset, model: act.ACTPolicy, optimizer, scheduler, demos: list[Demo], norm: dict,
+def fit(st: Stage, preset: presets.Preset, model: act.ACTPolicy, optimizer, scheduler, demos: list[Demo], norm: dict,
         seed: int, start: int, dd: Dist, run: Run, meta, log, task: str) -> None:
     """Optimizer steps `start`..st.steps: samples keyed by (seed, step), diagnostics every diag_every steps,
     resume.pt every ckpt_every steps."""
@@ -789,7 +586,7 @@ def fit(st: Stage, preset: Preset, model: act.ACTPolicy, optimizer, scheduler, d
                 f"{record['sec_per_step']:.2f}s/step")
         # checkpoint: model, optimizer and schedule, so --resume continues this run exactly
         if dd.main and (done % preset.ckpt_every == 0 or done == st.steps):
-            save_checkpoint(meta(step=done) | {"model": model.state_dict(), "optimizer": optimizer.state_dict(),
+            storage.save_checkpoint(meta(step=done) | {"model": model.state_dict(), "optimizer": optimizer.state_dict(),
                                                "scheduler": scheduler.state_dict()}, run.resume)
 
 
@@ -830,11 +627,9 @@ def trim_log(path: str, step: int) -> None:
 
 # ----------------------------------------------------------------------------- the command
 
-def sim_config(preset: Preset) -> sim_env.SimConfig:
-    return sim_env.SimConfig(image_size=tuple(preset.image_size), tactile=tuple(preset.tactile_size))
 
 
-def ensure_demos(task: str, preset: Preset, data_dir: str, episodes, workers: int, log=print) -> None:
+def ensure_demos(task: str, preset: presets.Preset, data_dir: str, episodes, workers: int, log=print) -> None:
     """Record whichever of `episodes` have no verified demo yet (the recorder skips finished ones)."""
     try:
         have = storage.verified_episodes(storage.load_manifest(data_dir, task))
@@ -843,13 +638,13 @@ def ensure_demos(task: str, preset: Preset, data_dir: str, episodes, workers: in
     missing = sorted(set(episodes) - have)
     if missing:
         log(f"{len(missing)} demos of {task} are missing in {data_dir}: recording them with the scripted expert")
-        record_demos.record(task, missing, data_dir, sim_config(preset), workers=workers)
+        record_demos.record(task, missing, data_dir, presets.sim_config(preset), workers=workers)
 
 
 BENCH_WARMUP = 3   # first steps of a benchmark excluded (allocator, oneDNN primitive creation)
 
 
-def bench(preset: Preset, task: str, arms: tuple[str, ...], steps: int, log=print) -> dict[str, dict]:
+def bench(preset: presets.Preset, task: str, arms: tuple[str, ...], steps: int, log=print) -> dict[str, dict]:
     """Training speed of each arm at `preset`: the real loop of `train` on 2 demos recorded into a temporary
     folder, timed from step BENCH_WARMUP to `steps`. -> arm -> {'sec_per_step', 'samples_per_s', 'batch'}."""
     if steps <= BENCH_WARMUP:
@@ -859,10 +654,10 @@ def bench(preset: Preset, task: str, arms: tuple[str, ...], steps: int, log=prin
     out = {}
     with tempfile.TemporaryDirectory(prefix="bench_") as root:
         data, runs = os.path.join(root, "data"), os.path.join(root, "runs")
-        record_demos.record(task, [0, 1], data, sim_config(preset), workers=1)
+        record_demos.record(task, [0, 1], data, presets.sim_config(preset), workers=1)
         for arm in ("act",) + tuple(a for a in arms if a != "act"):    # the AFM family starts from a baseline
             train(arm, task, timed, data, runs, steps=steps, episodes=[0, 1], log=lambda *_: None)
-            with open(os.path.join(run_dir(runs, preset.name, task, arm), "log.jsonl")) as f:
+            with open(os.path.join(storage.run_dir(runs, preset.name, task, arm), "log.jsonl")) as f:
                 at = {r["step"]: r["sec_per_step"] * r["step"] for r in map(json.loads, f)}   # seconds since start
             sec = (at[steps] - at[BENCH_WARMUP]) / (steps - BENCH_WARMUP)
             micro, accum = batch_layout(stage(preset, arm), 1)
@@ -886,7 +681,7 @@ def parse_args(argv=None) -> argparse.Namespace:
                          "(--steps, default 20; nothing is kept)")
     ap.add_argument("--task", default="put_shelf", choices=(*TASK_NAMES, *sim_tasks.CONTROLS, "all"),
                     help="a task, a positive control (never part of 'all'), or all seven tasks")
-    ap.add_argument("--preset", default="cpu", choices=sorted(PRESETS))
+    ap.add_argument("--preset", default="cpu", choices=sorted(presets.PRESETS))
     ap.add_argument("--data", default="data", help="demo folder (data/<task>/episode_<e>.hdf5 + manifest.json)")
     ap.add_argument("--runs", default="runs", help="checkpoints and logs go to RUNS/<preset>/<task>/<arm>/")
     ap.add_argument("--episodes", default=None, help="training episodes, e.g. 0-39 (default: the task's split)")
@@ -906,44 +701,15 @@ def parse_args(argv=None) -> argparse.Namespace:
     return args
 
 
-def override(preset: Preset, assignments: list[str]) -> Preset:
-    """The preset with FIELD=VALUE overrides (VALUE read as JSON, else as a string), for recipe trials.
-
-    FIELD is a name of `flat_fields` (act_batch, act.dec_layers, afm.n_future); a model-config field may also
-    be given bare (dec_layers) where only one config has it.
-    """
-    names = list(flat_fields(preset))
-    changes: dict[str, dict] = {"": {}, **{n: {} for n in NESTED}}
-    for item in assignments:
-        name, eq, text = item.partition("=")
-        qualified = [n for n in names if n == name or n.split(".")[-1] == name and "." in n and "." not in name]
-        if not eq or len(qualified) != 1:
-            raise ValueError(f"--set {item!r}: expected FIELD=VALUE with FIELD one of {', '.join(names)}")
-        value = field_value(text)
-        config, _, field_name = qualified[0].rpartition(".")
-        changes[config][field_name] = tuple(value) if isinstance(value, list) else value
-    nested = {n: dataclasses.replace(getattr(preset, n), **changes[n]) for n in NESTED if changes[n]}
-    return dataclasses.replace(preset, **changes[""], **nested)
 
 
-def field_value(text: str):
-    """A --set VALUE: JSON where it parses (1e-4, true, [], ["tac_left"]), a bracketed list of bare words
-    ([tac_left, tac_right]) as those strings, anything else as the string itself."""
-    try:
-        return json.loads(text)
-    except json.JSONDecodeError:
-        if text.startswith("[") and text.endswith("]"):
-            return [word.strip() for word in text[1:-1].split(",") if word.strip()]
-        return text
-
-
-def run_task(args: argparse.Namespace, preset: Preset, task: str, arms: tuple[str, ...]) -> None:
+def run_task(args: argparse.Namespace, preset: presets.Preset, task: str, arms: tuple[str, ...]) -> None:
     """Demos if missing, the baseline if an AFM-family arm needs it and it is missing, then each arm."""
     torchrun = int(os.environ.get("WORLD_SIZE", "1")) > 1
     if args.episodes:
         episodes = needed = record_demos.parse_episodes(args.episodes)
     else:   # the training split, the development and evaluation oracles, so evaluate.py finds its demos too
-        splits = split_episodes(task)
+        splits = presets.split_episodes(task)
         episodes = splits["train"]
         needed = sorted(set(episodes) | set(splits["dev"]) | set(splits["eval"]))
     if preset.afm_every_goal:
@@ -974,7 +740,7 @@ def main(argv=None) -> int:
 
 
 def run(args: argparse.Namespace) -> None:
-    preset = override(PRESETS[args.preset], args.set)
+    preset = presets.override(presets.PRESETS[args.preset], args.set)
     preset.validate()
     act.check_weights_files(preset.act)      # a missing weights file is refused before any demo is recorded
     keep_freed_memory()
@@ -986,8 +752,9 @@ def run(args: argparse.Namespace) -> None:
         raise ValueError(f"--workers {args.workers}: need at least 1 recorder process")
     if int(os.environ.get("RANK", "0")) == 0:
         print(f"preset {preset.name}: deviations from the paper (field: paper -> here):")
-        for name, (paper, here) in deviations(preset).items():
-            print(f"  {name}: {paper} -> {here}" + (f"  ({WHY[name]})" if name in WHY else ""))
+        for name, (paper, here) in presets.deviations(preset).items():
+            why = presets.reason(name)
+            print(f"  {name}: {paper} -> {here}" + (f"  ({why})" if why else ""))
     arms = ARMS if args.arm in ("all", None) else (args.arm,)
     if args.bench:
         if args.task == "all":

@@ -13,6 +13,7 @@ import torch
 import act
 import afm
 import evaluate as ev
+import presets
 import report
 import record_demos
 import sim_env
@@ -35,7 +36,7 @@ def test_control_is_registered_apart_from_the_seven_tasks():
     assert CONTROL in st.CONTROLS and CONTROL not in st.TASKS
     assert st.get_task(CONTROL).name == CONTROL
     assert CONTROL not in train.TASK_NAMES and CONTROL not in ev.parse_tasks("all")
-    assert train.split_episodes(CONTROL) == {"train": list(range(50)), "dev": list(range(100, 120)),
+    assert presets.split_episodes(CONTROL) == {"train": list(range(50)), "dev": list(range(100, 120)),
                                              "eval": list(range(50, 100))}
     with pytest.raises(ValueError, match="on its own"):
         ev.parse_tasks(f"put_shelf,{CONTROL}")
@@ -175,18 +176,18 @@ def test_vision_only_policy_has_no_tactile_parameters():
     assert not any("tac" in name for name, _ in policy.named_parameters())
     qpos, images = torch.zeros(2, 8), {"cam_high": torch.rand(2, 3, 32, 32)}
     assert policy(qpos, images)["a_hat"].shape == (2, 4, 8)
-    assert train.arm_folder("act", vision_only=True) == "act-vision"
+    assert storage.arm_folder("act", vision_only=True) == "act-vision"
 
 
 def test_vision_condition_refuses_a_tactile_checkpoint_and_vice_versa(tmp_path):
-    smoke = train.PRESETS["smoke"]
+    smoke = presets.PRESETS["smoke"]
     data, runs = str(tmp_path / "data"), str(tmp_path / "runs")
-    record_demos.record("put_shelf", [0], data, train.sim_config(smoke), workers=1)
-    vision = train.override(smoke, ["act.tactile=[]"])
+    record_demos.record("put_shelf", [0], data, presets.sim_config(smoke), workers=1)
+    vision = presets.override(smoke, ["act.tactile=[]"])
     train.train("act", "put_shelf", smoke, data, runs, steps=1, episodes=[0], log=lambda *_: None)
     train.train("act", "put_shelf", vision, data, runs, steps=1, episodes=[0], log=lambda *_: None)
     manifest = storage.load_manifest(data, "put_shelf")
-    sim = train.sim_config(smoke)
+    sim = presets.sim_config(smoke)
     touch_path = ev.checkpoint_path(runs, "smoke", "put_shelf", "act")
     vision_path = ev.checkpoint_path(runs, "smoke", "put_shelf", "vision")
     assert vision_path.endswith(os.path.join("act-vision", "final.pt")) and os.path.isfile(vision_path)
@@ -201,22 +202,22 @@ def test_vision_condition_refuses_a_tactile_checkpoint_and_vice_versa(tmp_path):
 
 
 def test_afm_every_goal_trains_the_afm_stage_on_every_goal_of_the_baselines_scenes(tmp_path):
-    every = train.override(train.PRESETS["smoke"], ["afm_every_goal=true"])
+    every = presets.override(presets.PRESETS["smoke"], ["afm_every_goal=true"])
     data, runs = str(tmp_path / "data"), str(tmp_path / "runs")
     variants = [record_demos.GOAL_VARIANTS + 100 * g for g in range(3)]
     assert train.goal_variants(CONTROL, [0]) == variants
-    record_demos.record(CONTROL, [0, *variants], data, train.sim_config(every), workers=1)
+    record_demos.record(CONTROL, [0, *variants], data, presets.sim_config(every), workers=1)
     base = train.train("act", CONTROL, every, data, runs, steps=1, episodes=[0], log=lambda *_: None)
-    assert train.load_checkpoint(base)["data"]["train_episodes"] == [0]            # the baseline: the scene's own goal
+    assert storage.load_checkpoint(base)["data"]["train_episodes"] == [0]            # the baseline: the scene's own goal
     final = train.train("ifm", CONTROL, every, data, runs, steps=1, episodes=[0], log=lambda *_: None)
-    ckpt = train.load_checkpoint(final)
+    ckpt = storage.load_checkpoint(final)
     manifest = storage.load_manifest(data, CONTROL)
-    assert ckpt["data"] == {"train_episodes": variants, "demos_sha256": train.demos_digest(manifest, variants)}
+    assert ckpt["data"] == {"train_episodes": variants, "demos_sha256": storage.demos_digest(manifest, variants)}
     assert ckpt["baseline_sha256"] == storage.file_sha256(base)
-    assert "afm_every_goal" in train.deviations(every) and "afm_every_goal" in train.WHY
+    assert "afm_every_goal" in presets.deviations(every) and presets.reason("afm_every_goal")
     ifm = train.stage(every, "ifm", 1)
     assert train.already_trained(train.run_paths(runs, every, CONTROL, ifm), ifm, CONTROL, every, variants)
-    plain = train.PRESETS["smoke"]                               # its final.pt was trained on other demos
+    plain = presets.PRESETS["smoke"]                               # its final.pt was trained on other demos
     assert not train.already_trained(train.run_paths(runs, plain, CONTROL, train.stage(plain, "ifm", 1)),
                                      train.stage(plain, "ifm", 1), CONTROL, plain, [0])
     with pytest.raises(ValueError, match="only a positive control"):
@@ -232,16 +233,16 @@ def test_afm_every_goal_trains_the_afm_stage_on_every_goal_of_the_baselines_scen
 # ---------------------------------------------------------------------------
 
 def test_afm_stage_seed_changes_its_samples_and_noise_never_the_baseline(tmp_path):
-    smoke = train.PRESETS["smoke"]
+    smoke = presets.PRESETS["smoke"]
     data, runs = str(tmp_path / "data"), str(tmp_path / "runs")
-    record_demos.record("put_shelf", [0, 1], data, train.sim_config(smoke), workers=1)
+    record_demos.record("put_shelf", [0, 1], data, presets.sim_config(smoke), workers=1)
     base = train.train("act", "put_shelf", smoke, data, runs, steps=1, episodes=[0, 1], log=lambda *_: None)
     before = storage.file_sha256(base)
     paths = {seed: train.train("ifm", "put_shelf", smoke, data, runs, seed=seed, episodes=[0, 1],
                                log=lambda *_: None) for seed in (0, 1)}
     assert paths[0].endswith(os.path.join("ifm", "final.pt")) and paths[1].endswith(os.path.join("ifm-seed1", "final.pt"))
     assert storage.file_sha256(base) == before
-    ckpts = {s: train.load_checkpoint(p) for s, p in paths.items()}
+    ckpts = {s: storage.load_checkpoint(p) for s, p in paths.items()}
     assert ckpts[0]["baseline_sha256"] == ckpts[1]["baseline_sha256"] == before
     assert (ckpts[0]["seed"], ckpts[1]["seed"]) == (0, 1)
     assert any(not torch.equal(ckpts[0]["model"][k], ckpts[1]["model"][k]) for k in ckpts[0]["model"])
@@ -251,14 +252,14 @@ def test_afm_stage_seed_changes_its_samples_and_noise_never_the_baseline(tmp_pat
     assert ev.checkpoint_path(runs, "smoke", "put_shelf", "act", 1) == base      # every seed's baseline
     manifest = storage.load_manifest(data, "put_shelf")
     with pytest.raises(ValueError, match="--seed 1"):
-        ev.check_checkpoint(paths[1], "ifm", "put_shelf", "smoke", train.sim_config(smoke), manifest, seed=0)
+        ev.check_checkpoint(paths[1], "ifm", "put_shelf", "smoke", presets.sim_config(smoke), manifest, seed=0)
 
 
 def test_paper_budget_preset_starts_from_the_cpu_baseline():
-    budget, cpu = train.PRESETS["cpu_afm2000"], train.PRESETS["cpu"]
+    budget, cpu = presets.PRESETS["cpu_afm2000"], presets.PRESETS["cpu"]
     assert (budget.afm_steps, budget.lr, budget.gate_lr, budget.min_lr) == (2000, 1e-5, 1e-3, 1e-6)
     assert budget.baseline_preset == "cpu"
-    differ = {k for k, v in train.flat_fields(budget).items() if train.flat_fields(cpu)[k] != v}
+    differ = {k for k, v in presets.flat_fields(budget).items() if presets.flat_fields(cpu)[k] != v}
     assert differ == {"afm_steps", "lr", "gate_lr", "ckpt_every", "baseline_preset"}
     assert train.baseline_path("runs", budget, "put_shelf") == os.path.join("runs", "cpu", "put_shelf", "act", "final.pt")
     assert ev.checkpoint_preset("cpu_afm2000", "act") == "cpu" and ev.checkpoint_preset("cpu_afm2000", "ifm") == "cpu_afm2000"
@@ -366,4 +367,4 @@ def test_gate_init_is_a_named_field_and_the_paper_default_hides_every_slot():
     trial = afm.FutureMemory(afm.AFMConfig(n_future=4, gate_init=1.0), 32, 2, cams, tacs)
     assert torch.equal(paper.slot_gate, torch.zeros(12)) and torch.equal(trial.slot_gate, torch.ones(12))
     assert all(fm.temporal[m].gate.item() == 0.0 for fm in (paper, trial) for m in afm.MODALITIES)
-    assert "afm.gate_init" in train.deviations(train.override(train.PRESETS["cpu"], ["afm.gate_init=1.0"]))
+    assert "afm.gate_init" in presets.deviations(presets.override(presets.PRESETS["cpu"], ["afm.gate_init=1.0"]))

@@ -19,18 +19,20 @@ from PIL import Image, ImageSequence
 import act
 import evaluate as ev
 import oracle
+import presets
 import report
 import record_demos
 import sim_env
 import sim_tasks
+import speedups
 import storage
 import train
 from evaluate import EvalConfig
 from report import CONDITIONS
 
 TASK = "lift_bottle"
-SMOKE = train.PRESETS["smoke"]
-SIM = train.sim_config(SMOKE)
+SMOKE = presets.PRESETS["smoke"]
+SIM = presets.sim_config(SMOKE)
 TRAIN, EVAL = [0], [50]
 MAX_CALLS = 5   # the smoke horizon override: recorded in every line
 
@@ -54,8 +56,8 @@ def config(bench, results: str, **kw) -> EvalConfig:
 def load_policy(bench, condition: str):
     """A fresh (uncached) policy of the condition's checkpoint and its statistics."""
     _, _, runs = bench
-    ckpt = train.load_checkpoint(ev.checkpoint_path(runs, "smoke", TASK, condition))
-    return (ev.inference_policy(train.policy_from_checkpoint(ckpt)),          # as the workers run it
+    ckpt = storage.load_checkpoint(ev.checkpoint_path(runs, "smoke", TASK, condition))
+    return (ev.inference_policy(act.ACTPolicy.from_checkpoint(ckpt)),          # as the workers run it
             {k: np.asarray(v, np.float32) for k, v in ckpt["norm"].items()})
 
 
@@ -285,7 +287,7 @@ def test_policy_rows_do_not_depend_on_their_batch_at_cpu_preset_size():
     """At the cpu preset's dimensions, where the transformer's matrix products change their last bits with the
     batch size, each row's chunk is the same bits alone as among eight (the smoke size cannot show this)."""
     torch.manual_seed(0)
-    preset = train.PRESETS["cpu"]
+    preset = presets.PRESETS["cpu"]
     policy = ev.inference_policy(act.ACTPolicy(train.act_config(preset, "lift_can"), "act"))        # as a worker's
     stats = {"qpos_mean": np.zeros(8, np.float32), "qpos_std": np.ones(8, np.float32)}
     sizes = {n: preset.image_size for n in policy.cfg.cameras} | {n: preset.tactile_size for n in policy.cfg.tactile}
@@ -315,7 +317,7 @@ def test_bench_prints_one_row_per_condition_and_setting(bench, capsys):
                     "--conditions", "act,oracle", "--episodes", "0,50", "--envs", "2", "--max-calls", "10"]) == 0
     lines = capsys.readouterr().out.splitlines()
     header = next(i for i, ln in enumerate(lines) if ln.startswith("condition"))
-    assert lines[header - 1].startswith("evaluate.py --bench") and lines[header - 1].endswith(f"on {train.machine()}")
+    assert lines[header - 1].startswith("evaluate.py --bench") and lines[header - 1].endswith(f"on {speedups.machine()}")
     rows = [ln.split() for ln in lines[header + 1:]]
     assert [(r[0], r[1], r[2]) for r in rows] == [(c, w, e) for c in ("act", "oracle")
                                                   for w, e in (("1", "1"), ("1", "2"), ("2", "1"), ("2", "2"))]
@@ -449,7 +451,7 @@ def test_mismatched_mapping_refused(bench, tmp_path):
 
 def test_demos_of_another_sim_config_refused(bench):
     with pytest.raises(ValueError, match="different sim_config"):
-        ev.TaskData.load(bench[1], TASK).check_sim(train.sim_config(train.PRESETS["cpu"]))
+        ev.TaskData.load(bench[1], TASK).check_sim(presets.sim_config(presets.PRESETS["cpu"]))
 
 
 # ---------------------------------------------------------------------------

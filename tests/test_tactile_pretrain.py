@@ -13,6 +13,7 @@ import torch
 import torchvision
 
 import act
+import presets
 import sim_env
 import storage
 import tactile
@@ -194,15 +195,15 @@ def test_a_baseline_built_from_a_weights_file_records_its_sha256(tmp_path):
     import conftest
     path = tmp_path / "tac.pth"
     write_resnet18(path)
-    preset = train.override(train.PRESETS["smoke"], [f"act.tactile_weights={path}"])
+    preset = presets.override(presets.PRESETS["smoke"], [f"act.tactile_weights={path}"])
     data = conftest.write_demo_folder(tmp_path / "data", "put_shelf", [0, 1], image_size=preset.image_size,
                                       tactile_size=preset.tactile_size)
     final = train.train("act", "put_shelf", dataclasses.replace(preset, act_steps=1), data, str(tmp_path / "runs"),
                         episodes=[0, 1], log=lambda *_: None)
-    ckpt = train.load_checkpoint(final, "act")
+    ckpt = storage.load_checkpoint(final, "act")
     assert ckpt["weights_sha256"] == {str(path): storage.file_sha256(str(path))}
     os.remove(path)                                        # evaluation needs the checkpoint, not the file
-    policy = train.policy_from_checkpoint(ckpt)
+    policy = act.ACTPolicy.from_checkpoint(ckpt)
     assert policy.cfg.tactile_weights == str(path)
 
 
@@ -226,8 +227,8 @@ def test_train_refuses_a_negative_seed_and_reads_a_list_of_bare_words(tmp_path, 
     argv = ["--arm", "act", "--task", "put_shelf", "--preset", "smoke", "--data", str(tmp_path / "data")]
     assert train.main([*argv, "--seed", "-1"]) == 2
     assert "--seed -1" in capsys.readouterr().err and not (tmp_path / "data").exists()
-    preset = train.override(train.PRESETS["smoke"], ["act.tactile=[tac_left]"])
+    preset = presets.override(presets.PRESETS["smoke"], ["act.tactile=[tac_left]"])
     assert preset.act.tactile == ("tac_left",)
-    assert train.override(train.PRESETS["smoke"], ["act.tactile=[]"]).act.tactile == ()
-    assert train.override(train.PRESETS["smoke"], ['act.tactile=["tac_right", "tac_left"]']).act.tactile == (
+    assert presets.override(presets.PRESETS["smoke"], ["act.tactile=[]"]).act.tactile == ()
+    assert presets.override(presets.PRESETS["smoke"], ['act.tactile=["tac_right", "tac_left"]']).act.tactile == (
         "tac_right", "tac_left")

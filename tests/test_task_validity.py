@@ -14,6 +14,7 @@ import pybullet as p
 import pytest
 
 import oracle
+import presets
 import record_demos
 import sim_env
 import sim_tasks as st
@@ -247,7 +248,7 @@ def test_bad_command_lines_get_one_line_errors(capsys):
 def test_hint_after_a_missing_demo_names_the_preset(tmp_path):
     """Demos at the smoke preset's sizes: the hint must re-record at those sizes, not the recorder's default."""
     import train
-    smoke = train.PRESETS["smoke"]
+    smoke = presets.PRESETS["smoke"]
     data = write_demo_folder(tmp_path, "put_shelf", [0], image_size=smoke.image_size, tactile_size=smoke.tactile_size)
     with pytest.raises(ValueError) as err:
         train.load_demos(data, "put_shelf", [0, 1], smoke)

@@ -14,12 +14,15 @@ import torch
 import act
 import evaluate as ev
 import oracle
+import presets
 import sim_tasks
+import speedups
+import storage
 import train
 from conftest import write_demo_folder
 
 TASK = "put_shelf"
-SMOKE = train.PRESETS["smoke"]
+SMOKE = presets.PRESETS["smoke"]
 EPISODES = [0, 1]
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -38,7 +41,7 @@ def trained(tmp_path_factory):
 
 def test_baseline_checkpoint_carries_its_provenance(trained):
     data, runs, base = trained
-    ckpt = train.load_checkpoint(base, "act", TASK, "smoke")
+    ckpt = storage.load_checkpoint(base, "act", TASK, "smoke")
     assert ckpt["step"] == SMOKE.act_steps
     assert ckpt["data"]["train_episodes"] == EPISODES and len(ckpt["data"]["demos_sha256"]) == 64
     assert ckpt["code_version"] == train.code_version()
@@ -52,8 +55,8 @@ def test_baseline_checkpoint_carries_its_provenance(trained):
 def test_afm_family_trains_from_the_baseline_and_logs_diagnostics(trained):
     data, runs, base = trained
     final = train.train("afm", TASK, SMOKE, data, runs, episodes=EPISODES, log=lambda *_: None)
-    ckpt = train.load_checkpoint(final, "afm", TASK, "smoke")
-    base_ckpt = train.load_checkpoint(base, "act")
+    ckpt = storage.load_checkpoint(final, "afm", TASK, "smoke")
+    base_ckpt = storage.load_checkpoint(base, "act")
     assert ckpt["baseline_sha256"] == train.storage.file_sha256(base) and base_ckpt["baseline_sha256"] is None
     # the frozen current encoders are exactly the baseline's after training
     for k, v in base_ckpt["model"].items():
@@ -95,7 +98,7 @@ def test_future_loss_compares_the_own_future_with_a_donors(trained, capsys):
 
 
 def test_param_groups_schedule_and_clipping_follow_the_paper():
-    paper = train.PRESETS["paper"]
+    paper = presets.PRESETS["paper"]
     model = act.ACTPolicy.from_baseline(act.ACTPolicy(train.act_config(SMOKE, TASK), "act"), "afm",
                                         train.afm_config(SMOKE, "afm"))
     opt, sched = train.build_optimizer(model, train.stage(paper, "afm"))
@@ -163,17 +166,17 @@ def uninterrupted_and_resumed(arm: str, preset, data: str, root, monkeypatch, ol
     old_layout, written with contiguous tensors) and resumed, in root/cut."""
     quiet = dict(episodes=EPISODES, log=lambda *_: None)
     full = train.train(arm, TASK, preset, data, str(root / "full"), **quiet)
-    real_save = train.save_checkpoint
+    real_save = storage.save_checkpoint
 
     def save_then_die(obj, path):
         cut = obj.get("step") == 2 and path.endswith("resume.pt")
         real_save(contiguous(obj) if cut and old_layout else obj, path)
         if cut:
             raise KeyboardInterrupt
-    monkeypatch.setattr(train, "save_checkpoint", save_then_die)
+    monkeypatch.setattr(storage, "save_checkpoint", save_then_die)
     with pytest.raises(KeyboardInterrupt):
         train.train(arm, TASK, preset, data, str(root / "cut"), **quiet)
-    monkeypatch.setattr(train, "save_checkpoint", real_save)
+    monkeypatch.setattr(storage, "save_checkpoint", real_save)
     return full, train.train(arm, TASK, preset, data, str(root / "cut"), resume=True, **quiet)
 
 
@@ -224,14 +227,14 @@ def test_conv_weights_in_run_layout_change_no_bit(trained, tmp_path, monkeypatch
 def test_refusals_name_the_file(trained, tmp_path):
     data, runs, base = trained
     with pytest.raises(ValueError, match="for arm 'act', not 'afm'"):
-        train.load_checkpoint(base, "afm")
+        storage.load_checkpoint(base, "afm")
     with pytest.raises(ValueError, match="for task 'put_shelf', not 'lift_can'"):
-        train.load_checkpoint(base, "act", "lift_can")
+        storage.load_checkpoint(base, "act", "lift_can")
     with pytest.raises(FileNotFoundError, match="no checkpoint"):
-        train.load_checkpoint(str(tmp_path / "none.pt"))
+        storage.load_checkpoint(str(tmp_path / "none.pt"))
     (tmp_path / "bad.pt").write_bytes(b"not a checkpoint")
     with pytest.raises(ValueError, match="unreadable checkpoint"):
-        train.load_checkpoint(str(tmp_path / "bad.pt"))
+        storage.load_checkpoint(str(tmp_path / "bad.pt"))
     other = dataclasses.replace(SMOKE, image_size=(48, 48))
     with pytest.raises(ValueError, match="recorded with"):
         train.load_demos(data, TASK, EPISODES, other)
@@ -246,10 +249,10 @@ def test_batches_are_keyed_by_step_and_split_across_processes():
     assert a == train.step_items(demos, seed=3, step=11, count=16)
     assert a != train.step_items(demos, seed=3, step=12, count=16)
     assert all(0 <= t < demos[i].T for i, t in a)
-    assert train.batch_layout(train.stage(train.PRESETS["paper"], "afm"), world=1) == (1, 16)
-    assert train.batch_layout(train.stage(train.PRESETS["paper"], "afm"), world=2) == (1, 8)
+    assert train.batch_layout(train.stage(presets.PRESETS["paper"], "afm"), world=1) == (1, 16)
+    assert train.batch_layout(train.stage(presets.PRESETS["paper"], "afm"), world=2) == (1, 8)
     with pytest.raises(ValueError, match="cannot be split"):
-        train.batch_layout(train.stage(train.PRESETS["paper"], "afm"), world=3)
+        train.batch_layout(train.stage(presets.PRESETS["paper"], "afm"), world=3)
 
 
 def test_chunk_targets_start_at_the_frames_policy_call(trained):
@@ -286,7 +289,7 @@ def test_two_process_ddp_matches_one_process(trained, tmp_path):
     assert one["step"] == two["step"] == SMOKE.afm_steps
     for k in one["model"]:
         torch.testing.assert_close(one["model"][k], two["model"][k], rtol=1e-4, atol=1e-5, msg=k)
-    changed = [k for k in one["model"] if not torch.equal(one["model"][k], train.load_checkpoint(base)["model"].get(k, one["model"][k]))]
+    changed = [k for k in one["model"] if not torch.equal(one["model"][k], storage.load_checkpoint(base)["model"].get(k, one["model"][k]))]
     assert changed        # the run really trained something
 
 
@@ -295,11 +298,11 @@ def test_frozen_future_encoders_are_encoded_once_and_stay_frozen(trained, tmp_pa
     data, runs, base = trained
     frozen = dataclasses.replace(SMOKE, name="smoke", train_future_encoders=False)
     demos, _ = train.load_demos(data, TASK, EPISODES, frozen)
-    model = act.ACTPolicy.from_baseline(train.policy_from_checkpoint(train.load_checkpoint(base)), "afm",
+    model = act.ACTPolicy.from_baseline(act.ACTPolicy.from_checkpoint(storage.load_checkpoint(base)), "afm",
                                         train.afm_config(frozen, "afm")).eval()
     torch.nn.init.constant_(model.future.slot_gate, 0.5)          # open the gates so slots reach the actions
     ocfg = oracle.OracleConfig(n_future=frozen.afm.n_future)
-    stats = {k: np.asarray(v, np.float32) for k, v in train.load_checkpoint(base)["norm"].items()}
+    stats = {k: np.asarray(v, np.float32) for k, v in storage.load_checkpoint(base)["norm"].items()}
     items = [(0, 0), (1, 5)]
     streams = model.cfg.streams
     with torch.no_grad():
@@ -330,13 +333,13 @@ def test_frozen_future_encoders_are_encoded_once_and_stay_frozen(trained, tmp_pa
     os.link(base, tmp_path / "smoke" / TASK / "act" / "final.pt")
     final = train.train("afm", TASK, frozen, data, str(tmp_path), episodes=EPISODES, log=lambda *_: None)
     after = torch.load(final, weights_only=False)["model"]
-    before = train.load_checkpoint(base)["model"]
+    before = storage.load_checkpoint(base)["model"]
     for k, v in after.items():
         if k.startswith("future.encoders."):
             src = k.replace("future.encoders.cams.", "current_cams.").replace("future.encoders.tacs.", "current_tacs.")
             assert torch.equal(v, before[src]), k
     torch.manual_seed(0)                                           # train()'s own initialisation, seed 0
-    init = act.ACTPolicy.from_baseline(train.policy_from_checkpoint(train.load_checkpoint(base)), "afm",
+    init = act.ACTPolicy.from_baseline(act.ACTPolicy.from_checkpoint(storage.load_checkpoint(base)), "afm",
                                        train.afm_config(frozen, "afm"))
     assert not torch.equal(after["future.reader.slots"], init.future.reader.slots.detach())  # the reader trained
 
@@ -351,11 +354,11 @@ def test_frozen_future_encoders_keep_the_two_camera_fusion_mlp_trainable(tmp_pat
     base = train.train("act", task, SMOKE, data, runs, episodes=EPISODES, log=lambda *_: None)
     frozen = dataclasses.replace(SMOKE, train_future_encoders=False)
     torch.manual_seed(0)                                           # train()'s own initialisation, seed 0
-    init = act.ACTPolicy.from_baseline(train.policy_from_checkpoint(train.load_checkpoint(base)), "afm",
+    init = act.ACTPolicy.from_baseline(act.ACTPolicy.from_checkpoint(storage.load_checkpoint(base)), "afm",
                                        train.afm_config(frozen, "afm"))
     final = train.train("afm", task, frozen, data, runs, episodes=EPISODES, log=lambda *_: None)
     after = torch.load(final, weights_only=False)["model"]
-    before = train.load_checkpoint(base)["model"]
+    before = storage.load_checkpoint(base)["model"]
     fuse = {k for k in after if k.startswith("future.encoders.fuse.")}
     assert len(fuse) == 4                                          # two Linear layers: weights and biases
     assert all(not torch.equal(after[k], init.state_dict()[k]) for k in fuse), fuse
@@ -375,23 +378,23 @@ def test_frozen_future_encoders_keep_the_two_camera_fusion_mlp_trainable(tmp_pat
 def test_development_split_never_overlaps_training_or_evaluation():
     """Recipes are chosen on dev episodes (100-119, Put Shelf also 40-49), never on the evaluation episodes."""
     for task in train.TASK_NAMES:
-        s = train.split_episodes(task)
-        assert set(train.DEV_EPISODES) <= set(s["dev"])
+        s = presets.split_episodes(task)
+        assert set(presets.DEV_EPISODES) <= set(s["dev"])
         assert not set(s["dev"]) & set(s["train"]) and not set(s["dev"]) & set(s["eval"])
         assert not set(s["train"]) & set(s["eval"]) and s["eval"] == list(range(50, 100))
-    assert train.split_episodes("put_shelf")["dev"][:10] == list(range(40, 50))
+    assert presets.split_episodes("put_shelf")["dev"][:10] == list(range(40, 50))
 
 
 def test_group_norm_backbones_build_train_and_stay_frozen_in_the_afm_family(trained, tmp_path):
     """--set backbone_norm=group: every ResNet-18 normalises with GroupNorm, the baseline's GroupNorm weights
     train, and the AFM family keeps its current encoders (GroupNorm included) exactly the baseline's."""
     data, _, _ = trained
-    gn = train.override(SMOKE, ["backbone_norm=group"])
-    assert gn == train.override(SMOKE, ["act.backbone_norm=group"])          # bare or qualified: one field
-    assert gn.act.backbone_norm == "group" and train.deviations(gn)["act.backbone_norm"] == ("frozen_bn", "group")
+    gn = presets.override(SMOKE, ["backbone_norm=group"])
+    assert gn == presets.override(SMOKE, ["act.backbone_norm=group"])          # bare or qualified: one field
+    assert gn.act.backbone_norm == "group" and presets.deviations(gn)["act.backbone_norm"] == ("frozen_bn", "group")
     base = train.train("act", TASK, gn, data, str(tmp_path), episodes=EPISODES, log=lambda *_: None)
-    ckpt = train.load_checkpoint(base, "act", TASK, "smoke")
-    model = train.policy_from_checkpoint(ckpt)
+    ckpt = storage.load_checkpoint(base, "act", TASK, "smoke")
+    model = act.ACTPolicy.from_checkpoint(ckpt)
     norms = [m for m in model.current_cams.modules() if isinstance(m, torch.nn.GroupNorm)]
     assert len(norms) == 20 and not any(isinstance(m, act.FrozenBatchNorm2d) for m in model.modules())
     torch.manual_seed(0)
@@ -404,17 +407,17 @@ def test_group_norm_backbones_build_train_and_stay_frozen_in_the_afm_family(trai
         if k.startswith(("current_cams.", "current_tacs.")):
             assert torch.equal(v, after[k]), k
     with pytest.raises(ValueError, match="--set"):
-        train.override(SMOKE, ["no_such_field=1"])
+        presets.override(SMOKE, ["no_such_field=1"])
 
 
 def test_camera_stride_16_trains_the_baseline_and_the_afm_family_on_the_finer_grid(trained, tmp_path):
     """--set camera_stride=16: a named deviation; the baseline trains, and the AFM family's cached current
     tokens (computed once per frame) carry the 4x finer camera grid through to the actions."""
     data, _, _ = trained
-    fine = train.override(SMOKE, ["camera_stride=16"])
-    assert fine.act.camera_stride == 16 and train.deviations(fine)["act.camera_stride"] == (32, 16)
+    fine = presets.override(SMOKE, ["camera_stride=16"])
+    assert fine.act.camera_stride == 16 and presets.deviations(fine)["act.camera_stride"] == (32, 16)
     base = train.train("act", TASK, fine, data, str(tmp_path), episodes=EPISODES, log=lambda *_: None)
-    model = train.policy_from_checkpoint(train.load_checkpoint(base, "act", TASK, "smoke"))
+    model = act.ACTPolicy.from_checkpoint(storage.load_checkpoint(base, "act", TASK, "smoke"))
     h, w = fine.image_size
     frame = torch.rand(1, 3, h, w)
     assert model.current_cams["cam_high"](frame).shape[-2:] == (h // 16, w // 16)
@@ -426,10 +429,10 @@ def test_tactile_stride_16_trains_the_baseline_on_a_grid_per_pad_and_the_afm_sta
     """--set act.tactile_stride=16: a named deviation; the baseline trains and evaluates on 2x2 tokens per pad;
     an AFM-family stage from that baseline stops with a one-line reason before training."""
     data, _, _ = trained
-    grid = train.override(SMOKE, ["act.tactile_stride=16"])
-    assert train.deviations(grid)["act.tactile_stride"] == (32, 16) and "act.tactile_stride" in train.WHY
+    grid = presets.override(SMOKE, ["act.tactile_stride=16"])
+    assert presets.deviations(grid)["act.tactile_stride"] == (32, 16) and presets.reason("act.tactile_stride")
     base = train.train("act", TASK, grid, data, str(tmp_path), episodes=EPISODES, log=lambda *_: None)
-    model = train.policy_from_checkpoint(train.load_checkpoint(base, "act", TASK, "smoke")).eval()
+    model = act.ACTPolicy.from_checkpoint(storage.load_checkpoint(base, "act", TASK, "smoke")).eval()
     h, w = grid.tactile_size
     images = {n: torch.rand(1, 3, *(grid.image_size if n in model.cfg.cameras else grid.tactile_size))
               for n in model.cfg.streams}
@@ -459,7 +462,7 @@ def test_augmented_baseline_is_deterministic_resumes_exactly_and_evaluates_unshi
     """augment_shift trains the baseline on shifted camera images (another model than without), twice the same;
     a run cut at step 2 and resumed ends bitwise equal; a rollout of it never calls the shift."""
     data, _, plain = trained
-    full, resumed = uninterrupted_and_resumed("act", train.override(SMOKE, ["augment_shift=2"]), data, tmp_path,
+    full, resumed = uninterrupted_and_resumed("act", presets.override(SMOKE, ["augment_shift=2"]), data, tmp_path,
                                               monkeypatch)
     a, b = torch.load(full, weights_only=False)["model"], torch.load(resumed, weights_only=False)["model"]
     assert all(torch.equal(a[k], b[k]) for k in a)
@@ -469,21 +472,21 @@ def test_augmented_baseline_is_deterministic_resumes_exactly_and_evaluates_unshi
     def no_shift(*_):
         raise AssertionError("evaluation must not shift images")
     monkeypatch.setattr(train, "random_shift", no_shift)
-    ckpt = train.load_checkpoint(full)
-    policy = train.policy_from_checkpoint(ckpt).eval()
+    ckpt = storage.load_checkpoint(full)
+    policy = act.ACTPolicy.from_checkpoint(ckpt).eval()
     stats = {k: np.asarray(v, np.float32) for k, v in ckpt["norm"].items()}
-    with sim_tasks.make_env(TASK, train.sim_config(SMOKE)) as env:
+    with sim_tasks.make_env(TASK, presets.sim_config(SMOKE)) as env:
         assert ev.rollout(env, policy, stats, "act", 0, horizon=2).steps == 2
     with pytest.raises(ValueError, match="augment_shift"):
-        train.override(SMOKE, ["augment_shift=16"]).validate()
+        presets.override(SMOKE, ["augment_shift=16"]).validate()
 
 
 def test_keeping_freed_memory_changes_no_bit(trained, tmp_path):
-    """train.keep_freed_memory (set by train.py and every rollout worker) moves memory, not values: a
+    """speedups.keep_freed_memory (set by train.py and every rollout worker) moves memory, not values: a
     baseline trained in a fresh process with it ends bitwise equal to one trained in a process without."""
     data = trained[0]
-    script = ("import sys, train; assert sys.argv[1] == '0' or train.keep_freed_memory(); "
-              "train.train('act', 'put_shelf', train.PRESETS['smoke'], sys.argv[2], sys.argv[3], "
+    script = ("import sys, presets, speedups, train; assert sys.argv[1] == '0' or speedups.keep_freed_memory(); "
+              "train.train('act', 'put_shelf', presets.PRESETS['smoke'], sys.argv[2], sys.argv[3], "
               "episodes=[0, 1], log=lambda *_: None)")
     finals, logs = [], []
     for keep in ("0", "1"):
@@ -505,6 +508,6 @@ def test_bench_times_every_arm_on_the_real_loop(capsys):
         assert r["samples_per_s"] == pytest.approx(r["batch"] / r["sec_per_step"])
     printed = capsys.readouterr().out.splitlines()
     assert printed[1].split() == ["arm", "batch", "s/step", "samples/s"] and len(printed) == 2 + len(train.ARMS)
-    assert printed[0].endswith(f"on {train.machine()}") and "cores, torch" in printed[0]   # names its machine
+    assert printed[0].endswith(f"on {speedups.machine()}") and "cores, torch" in printed[0]   # names its machine
     with pytest.raises(ValueError, match="--steps"):
         train.bench(SMOKE, TASK, ("act",), steps=train.BENCH_WARMUP)

@@ -33,6 +33,7 @@ import torch.nn.functional as F
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import act      # noqa: E402
+import presets
 import train    # noqa: E402
 
 STATE_DIM = 14   # ACT's detr_vae.build hard-codes a 14-dim state and action
@@ -82,7 +83,7 @@ def original_act(repo: str, cfg: act.ACTConfig):
 def this_act(cfg: act.ACTConfig):
     """act.py's baseline and train.py's step for it."""
     model = act.ACTPolicy(cfg, "act")
-    st = train.stage(train.PAPER, "act")
+    st = train.stage(presets.PAPER, "act")
     optimizer, scheduler = train.build_optimizer(model, st)
 
     def step(qpos, images, actions, is_pad):
@@ -96,7 +97,7 @@ def this_act(cfg: act.ACTConfig):
 
 def paper_config() -> act.ACTConfig:
     """The paper preset's model, with ACT's 14-dim state/action and three camera streams, no tactile."""
-    base = train.PAPER.act
+    base = presets.PAPER.act
     return act.ACTConfig(**{**{f: getattr(base, f) for f in base.__dataclass_fields__},
                             "action_dim": STATE_DIM, "state_dim": STATE_DIM, "cameras": CAMERAS, "tactile": ()})
 

@@ -28,6 +28,7 @@ import torch
 
 import act
 import oracle
+import presets
 import record_demos
 import storage
 import train
@@ -91,9 +92,9 @@ def by_quarter(losses: list[np.ndarray]) -> list[float]:
 
 
 def load(runs: str, preset: str, task: str, arm: str, seed: int) -> tuple[act.ACTPolicy, dict, str]:
-    path = os.path.join(train.run_dir(runs, preset, task, arm, seed), "final.pt")
-    ckpt = train.load_checkpoint(path, arm, task, preset)
-    return train.policy_from_checkpoint(ckpt).eval(), {k: np.asarray(v, np.float32) for k, v in ckpt["norm"].items()}, path
+    path = os.path.join(storage.run_dir(runs, preset, task, arm, seed), "final.pt")
+    ckpt = storage.load_checkpoint(path, arm, task, preset)
+    return act.ACTPolicy.from_checkpoint(ckpt).eval(), {k: np.asarray(v, np.float32) for k, v in ckpt["norm"].items()}, path
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -111,7 +112,7 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     try:
         policy, norm, path = load(args.runs, args.preset, args.task, args.arm, args.seed)
-        preset = train.PRESETS[args.preset]
+        preset = presets.PRESETS[args.preset]
         episodes = record_demos.parse_episodes(args.episodes)
         demos, _ = train.load_demos(args.data, args.task, episodes, preset)
         manifest = storage.load_manifest(args.data, args.task)

@@ -27,7 +27,6 @@ import afm
 import record_demos
 import sim_tasks
 import storage
-import train
 
 
 @torch.no_grad()
@@ -75,8 +74,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if args.phases < 2:
             raise ValueError(f"--phases {args.phases}: need at least 2")
-        path = os.path.join(train.run_dir(args.runs, args.preset, args.task, args.arm, args.seed), "final.pt")
-        policy = train.policy_from_checkpoint(train.load_checkpoint(path, args.arm, args.task, args.preset)).eval()
+        path = os.path.join(storage.run_dir(args.runs, args.preset, args.task, args.arm, args.seed), "final.pt")
+        policy = act.ACTPolicy.from_checkpoint(storage.load_checkpoint(path, args.arm, args.task, args.preset)).eval()
         manifest = storage.load_manifest(args.data, args.task)
         episodes = record_demos.parse_episodes(args.episodes)
         missing = [e for e in episodes if not storage.is_verified(manifest["episodes"].get(str(e)))]

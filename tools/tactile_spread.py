@@ -8,9 +8,9 @@ ResNet-18.
 A pad's token can only tell the policy where and how an object presses if its features differ where the
 images do. The feature is the trunk's pooled 512-D output (what act.TactileEncoder projects to its token),
 at K equal phases of each whole demo; the figure is the mean distance between two demos' features at the
-same phase relative to the features' mean norm (tools.future_spread.spread). Beside it, the same measure on
-what contact adds: features and images minus those of the pad's no-contact image (tactile.no_contact_image),
-so a constant background does not count. With neither flag the trunk has random weights (the scratch
+same phase relative to the features' mean norm (tools.future_spread.spread). Beside it, for scale, the same
+measure on the images minus the pad's no-contact image (tactile.no_contact_image): how much the pressed
+images themselves differ between demos. With neither flag the trunk has random weights (the scratch
 baseline's start).
 """
 from __future__ import annotations
@@ -29,7 +29,6 @@ import record_demos
 import sim_env
 import storage
 import tactile
-import train
 from tools.future_spread import spread
 
 
@@ -43,7 +42,7 @@ def pad_features(trunk: torch.nn.Module, frames: np.ndarray) -> np.ndarray:
 def trunks(args: argparse.Namespace) -> tuple[dict[str, torch.nn.Module], str]:
     """stream -> the trunk to measure, and what it is."""
     if args.checkpoint:
-        policy = train.policy_from_checkpoint(train.load_checkpoint(args.checkpoint, "act", args.task)).eval()
+        policy = act.ACTPolicy.from_checkpoint(storage.load_checkpoint(args.checkpoint, "act", args.task)).eval()
         return {n: enc.backbone for n, enc in policy.current_tacs.items()}, f"baseline {args.checkpoint}"
     torch.manual_seed(args.seed)
     trunk = act.resnet18_trunk(args.weights).eval()
@@ -79,7 +78,8 @@ def main(argv: list[str] | None = None) -> int:
         sim = storage.read_episode(storage.episode_path(args.data, args.task, episodes[0],
                                                         manifest["episodes"][str(episodes[0])]), arrays=False)
         tac_cfg = sim_env.SimConfig.from_dict(json.loads(sim["attrs"]["sim_config"])).tactile_config()
-        blank = {n: tactile.no_contact_image(tac_cfg, side) for n, side in zip(oracle.TACTILE_STREAMS, ("left", "right"))}
+        blank = {n: tactile.no_contact_image(tac_cfg, side)
+                 for n, side in zip(oracle.TACTILE_STREAMS, ("left", "right"))}
         for e in episodes:
             images = storage.read_episode(storage.episode_path(args.data, args.task, e, manifest["episodes"][str(e)]),
                                           streams=list(nets), arrays=False)["images"]
@@ -92,15 +92,12 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     pairs = list(itertools.combinations(range(len(episodes)), 2))
     print(f"tactile_spread: {args.task}, {label}, {len(episodes)} demos ({args.episodes}), {args.phases} phases 0..1")
-    print(f"{'pad':<10}{'features (mean; per phase)':<58}{'contact part: features':<24}images")
-    for n, net in nets.items():
+    print(f"{'pad':<10}{'features (mean; per phase)':<58}images pressed (mean over contact phases)")
+    for n in nets:
         rel = spread(feats[n], pairs)
-        f0 = pad_features(net, blank[n][None])[0]
         with np.errstate(invalid="ignore", divide="ignore"):   # no contact at a phase: 0 / 0, left out
-            part = spread([x - f0 for x in feats[n]], pairs)
             img = spread([x - blank[n].reshape(1, -1).astype(np.float32) for x in pixels[n]], pairs)
-        print(f"{n:<10}{rel.mean():<7.3f}" + " ".join(f"{v:.3f}" for v in rel)
-              + f"   {np.nanmean(part):<22.3f}{np.nanmean(img):.3f}")
+        print(f"{n:<10}{rel.mean():<7.3f}" + " ".join(f"{v:.3f}" for v in rel) + f"   {np.nanmean(img):.3f}")
     return 0
 
 

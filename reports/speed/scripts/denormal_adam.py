@@ -3,11 +3,11 @@ time as saved against with those moments zeroed (synthetic gradients, most of th
 Usage (repository root): python reports/speed/scripts/denormal_adam.py RUNS/cpu/TASK/act/resume.pt TASK"""
 import copy, sys, os, time
 sys.path.insert(0, os.getcwd())
-import torch, train, act
+import torch, presets, train, act
 
 path, task = sys.argv[1], sys.argv[2]
 saved = torch.load(path, weights_only=False, map_location="cpu")
-preset = train.PRESETS["cpu"]
+preset = presets.PRESETS["cpu"]
 model = act.ACTPolicy(train.act_config(preset, task), "act")
 model.load_state_dict(saved["model"])
 opt, _ = train.build_optimizer(model, train.stage(preset, "act"))

@@ -5,6 +5,8 @@ same_steps.py and prof.py take the same names."""
 import sys, os
 sys.path.insert(0, os.getcwd())
 import torch
+import presets
+import speedups
 import train
 
 LAYOUTS = ("per_layer", "contiguous", "channels_last")
@@ -32,5 +34,5 @@ def apply(layout: str) -> None:
 
 if __name__ == "__main__":
     apply(sys.argv[1])
-    train.keep_freed_memory()                  # as train.py's main
-    train.bench(train.PRESETS["cpu"], "lift_can", ("act",), int(sys.argv[2]) if sys.argv[2:] else 20)
+    speedups.keep_freed_memory()                  # as train.py's main
+    train.bench(presets.PRESETS["cpu"], "lift_can", ("act",), int(sys.argv[2]) if sys.argv[2:] else 20)

@@ -5,9 +5,9 @@ first b rows together against each row alone, b = 2..16. Prints whether all b ro
 import sys, os
 sys.path.insert(0, os.getcwd())
 import numpy as np, torch
-import act, train, evaluate as ev
+import act, presets, train, evaluate as ev
 torch.set_num_threads(1)
-preset = train.PRESETS["cpu"]
+preset = presets.PRESETS["cpu"]
 stats = {"qpos_mean": np.zeros(8, np.float32), "qpos_std": np.ones(8, np.float32)}
 for task in ("lift_can", "put_shelf"):
     for arm in ("act", "zero-train"):

@@ -136,7 +136,7 @@ def test_a_slid_contact_moves_the_markers_and_records_its_shear():
 
 def test_pretraining_resumes_to_the_bit_and_writes_weights_act_loads(dataset, tmp_path):
     out, _ = dataset
-    cfg = dataclasses.replace(tp.PretrainConfig(epochs=2, batch=25, held_out=0.34), log_every=1, ckpt_every=3)
+    cfg = dataclasses.replace(tp.PretrainConfig(epochs=2, batch=40, held_out=0.34), log_every=1, ckpt_every=5)
     torch.set_num_threads(1)
     full = tp.pretrain(out, str(tmp_path / "full.pth"), cfg, log=lambda *_: None)
     assert len(full["epochs"]) == 2 and math.isfinite(full["epochs"][-1]["loss"])
@@ -144,15 +144,15 @@ def test_pretraining_resumes_to_the_bit_and_writes_weights_act_loads(dataset, tm
     assert {"class_accuracy", "press_error_mm", "centroid_r2", "pose_angle_error_deg", "mask_iou"} <= set(full["epochs"][0])
     cut = str(tmp_path / "cut.pth")
 
-    def dies_at_step_6(message: str) -> None:
-        if message.startswith("step 6/"):
+    def dies_at_step_5(message: str) -> None:     # 3 steps an epoch: the epoch-1 checkpoint is step 3
+        if message.startswith("step 5/"):
             raise KeyboardInterrupt
     with pytest.raises(KeyboardInterrupt):
-        tp.pretrain(out, cut, cfg, log=dies_at_step_6)
-    assert torch.load(cut + ".resume.pt", weights_only=False)["step"] == 4 and not os.path.exists(cut)
+        tp.pretrain(out, cut, cfg, log=dies_at_step_5)
+    assert torch.load(cut + ".resume.pt", weights_only=False)["step"] == 3 and not os.path.exists(cut)
     resumed = tp.pretrain(out, cut, cfg, resume=True, log=lambda *_: None)
     logged = [json.loads(line)["step"] for line in open(cut + ".log.jsonl")]
-    assert logged == list(range(1, 9))
+    assert logged == list(range(1, 7))
     assert resumed["sha256"] == full["sha256"]
     assert resumed["epochs"] == full["epochs"]
     trunk = act.resnet18_trunk(full["weights"])

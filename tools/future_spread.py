@@ -46,6 +46,17 @@ def spread(features: list[np.ndarray], pairs: list[tuple[int, int]]) -> np.ndarr
     return dist / np.linalg.norm(X, axis=-1).mean(axis=0)
 
 
+def verified_demos(data: str, task: str, episodes: str) -> tuple[dict, list[int]]:
+    """The task's manifest and the episodes of `episodes` (e.g. '0-49'), refused unless each is a verified demo."""
+    manifest = storage.load_manifest(data, task)
+    chosen = record_demos.parse_episodes(episodes)
+    missing = [e for e in chosen if not storage.is_verified(manifest["episodes"].get(str(e)))]
+    if missing:
+        raise ValueError(f"{storage.manifest_path(data, task)}: no verified demo for episodes {missing[:5]}; "
+                         "record them first")
+    return manifest, chosen
+
+
 def goals_of(task: str, rows: list[dict]) -> list[int] | None:
     """The hidden goal of each demo (its manifest row: the reset seed, and a goal variant's forced goal) for a
     task whose records carry one (a positive control), else None."""
@@ -76,12 +87,7 @@ def main(argv: list[str] | None = None) -> int:
             raise ValueError(f"--phases {args.phases}: need at least 2")
         path = os.path.join(storage.run_dir(args.runs, args.preset, args.task, args.arm, args.seed), "final.pt")
         policy = act.ACTPolicy.from_checkpoint(storage.load_checkpoint(path, args.arm, args.task, args.preset)).eval()
-        manifest = storage.load_manifest(args.data, args.task)
-        episodes = record_demos.parse_episodes(args.episodes)
-        missing = [e for e in episodes if not storage.is_verified(manifest["episodes"].get(str(e)))]
-        if missing:
-            raise ValueError(f"{storage.manifest_path(args.data, args.task)}: no verified demo for episodes "
-                             f"{missing[:5]}; record them first")
+        manifest, episodes = verified_demos(args.data, args.task, args.episodes)
         phases = np.linspace(0.0, 1.0, args.phases)
         rows = [stream_features(policy, storage.read_episode(
             storage.episode_path(args.data, args.task, e, manifest["episodes"][str(e)]), arrays=False)["images"],

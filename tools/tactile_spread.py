@@ -25,11 +25,10 @@ import torch
 
 import act
 import oracle
-import record_demos
 import sim_env
 import storage
 import tactile
-from tools.future_spread import spread
+from tools.future_spread import spread, verified_demos
 
 
 @torch.no_grad()
@@ -66,12 +65,7 @@ def main(argv: list[str] | None = None) -> int:
         if args.phases < 2:
             raise ValueError(f"--phases {args.phases}: need at least 2")
         nets, label = trunks(args)
-        manifest = storage.load_manifest(args.data, args.task)
-        episodes = record_demos.parse_episodes(args.episodes)
-        missing = [e for e in episodes if not storage.is_verified(manifest["episodes"].get(str(e)))]
-        if missing:
-            raise ValueError(f"{storage.manifest_path(args.data, args.task)}: no verified demo for episodes "
-                             f"{missing[:5]}; record them first")
+        manifest, episodes = verified_demos(args.data, args.task, args.episodes)
         phases = np.linspace(0.0, 1.0, args.phases)
         feats = {n: [] for n in nets}
         pixels = {n: [] for n in nets}

@@ -158,7 +158,7 @@ def resnet18_trunk(weights: str | None, norm: str = "frozen_bn", stride: int = 3
     FrozenBatchNorm2d keeps its statistics and affine as buffers: they never
     train and never update, in the baseline as in the AFM family. With random
     weights it is the identity, which keeps feature scales moderate here
-    (measured std about 1.6 at layer4 on 64x64 inputs). Unlike DETR we train the
+    (reports/recipe/README.md). Unlike DETR we train the
     stem and layer1 in the baseline too: random low-level filters are no prior
     worth keeping. norm="group" swaps in GroupNorm, which normalises whatever
     the weights (frozen batch norm from random weights normalises nothing);

@@ -45,9 +45,9 @@ PANDA_HOME = (0.0, -0.5, 0.0, -2.3, 0.0, 1.8, math.pi / 4)   # hand down, grasp 
 def lowpoly_panda_urdf() -> str:
     """Path of a Panda URDF whose visuals are its collision meshes.
 
-    Rendering cost is set by triangle count: the stock visual meshes (~100k
-    triangles) cap TinyRenderer near 50 frames/s, the collision meshes give
-    ~400 frames/s at 64x64. The file is derived at run time from the installed
+    Rendering cost is set by triangle count, and the collision meshes have
+    far fewer triangles than the stock visual meshes (frames/s of each:
+    reports/speed/README.md). The file is derived at run time from the installed
     pybullet_data (never committed) and cached in the temp folder.
     """
     src_dir = os.path.join(pybullet_data.getDataPath(), "franka_panda")
@@ -118,7 +118,7 @@ class SimConfig:
     frame_every: int = 2                  # one stored demo frame every 2 policy calls (Eq. 2)
     image_size: tuple[int, int] = (64, 64)     # (H, W) of cam_high / cam_wrist
     tactile: Any = None                   # tactile.TactileConfig, its (H, W) size, or None = TactileConfig()
-    lowpoly: bool = True                  # collision meshes as visuals: ~8x faster rendering, same kinematics
+    lowpoly: bool = True                  # collision meshes as visuals: faster rendering, same kinematics
     arm_position_gain: float = 0.3        # pybullet POSITION_CONTROL gain of the arm joints
     settle_calls: int = 2                 # policy calls of physics (holding the home pose) inside reset
 

@@ -46,7 +46,7 @@ class TactileConfig:
     cam_distance: float = 0.015     # camera this far behind the gel surface: inside the Panda finger (17 mm thick there)
     depth_range: float = 0.006      # near plane this far behind the surface; deeper penetration would be clipped away
     gel_gain: float = 2.0           # gel indentation per metre of pybullet penetration (calibrated, see --calibrate)
-    gel_max: float = 0.0015         # indentation at which the gel saturates (tanh); the 20 N expert grip reaches ~70%
+    gel_max: float = 0.0015         # indentation at which the gel saturates (tanh): the expert grip stays below it
     blur_sigmas: tuple[float, ...] = (0.0003, 0.0008, 0.002) # elastomer smoothing scales, m (Taxim's multi-scale blur)
     blur_weights: tuple[float, ...] = (0.45, 0.4, 0.15)     # sum to 1: shape kept, sharp edges softened, a skirt around
     relief: float = 2.5             # slope gain before normals: the gel's sub-mm relief shown with GelSight-like contrast
@@ -155,8 +155,9 @@ def _tables(cfg: TactileConfig) -> _Tables:
 def gel_response(penetration: np.ndarray, cfg: TactileConfig) -> np.ndarray:
     """pybullet penetration (m) -> gel indentation (m).
 
-    pybullet's finger contact is stiff (30 kN/m: 0.65 mm at the expert's 20 N), a gel is softer, so the
-    indentation is `gel_gain` times larger, and it saturates at `gel_max` as a thin gel bottoms out.
+    pybullet's finger contact is stiff (its penetration at the expert's grip: `--calibrate`, reports/tasks/), a
+    gel is softer, so the indentation is `gel_gain` times larger, and it saturates at `gel_max` as a thin gel
+    bottoms out.
     """
     return cfg.gel_max * np.tanh(cfg.gel_gain * penetration / cfg.gel_max)
 

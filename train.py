@@ -464,7 +464,7 @@ def restore(run: Run, st: Stage, task: str, preset: presets.Preset, model: act.A
     model.load_state_dict(state["model"])
     try:
         optimizer.load_state_dict(state["optimizer"])
-    except ValueError as e:      # e.g. a two-camera AFM run of commit 849986e or older (its fusion MLP frozen)
+    except ValueError as e:      # e.g. a two-camera AFM run made when the fusion MLP was still frozen
         raise ValueError(f"{run.resume}: its optimizer state is for other trainable parameters ({e}); delete it "
                          "(or run without --resume) to train from step 0") from None
     scheduler.load_state_dict(state["scheduler"])

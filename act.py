@@ -375,6 +375,18 @@ class ACTPolicy(nn.Module):
     Inputs (the contract `preprocess` fixes): qpos (B, 8) normalised; images name -> (B, 3, H, W) in [0, 1];
     actions (B, chunk, 8) normalised; is_pad (B, chunk) bool; future name -> (B, N, 3, H, W)
     plus 'phase' (B, N) and 'mask' (B, N) bool. Output 'a_hat' (B, chunk, 8) normalised.
+
+    The ACT encoder's memory (Eq. 11; `memory`), one token a column, D wide:
+
+        baseline   [ z0       | q | M_current                                    ]
+        AFM family [ z0 + s1  | q | s2 ... s12 | M_current                       ]
+                     latent     qpos  11 slots   camera tokens (2x2 per camera at 64x64), one token per pad
+        position   latent's     qpos's  0 ... 0   2-D sine per camera cell, one learned per pad
+
+    z0 = latent_out_proj(z): the baseline's CVAE sample in training, z = 0 at inference and always in the AFM
+    family (no CVAE); s1..s12 = tanh(gate) times the slot reader's outputs (afm.py: 4 visual slots read H,
+    4 left read L and H, 4 right read R and H under AFM, Eq. 9; each only its own stream under IFM, Eq. 10).
+    The decoder's 50 queries cross-attend this memory.
     """
 
     def __init__(self, cfg: ACTConfig, arm: str = "act", afm_cfg: AFMConfig | None = None,

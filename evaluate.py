@@ -304,9 +304,7 @@ def rollouts(envs: Sequence[sim_env.Env], policy: act.ACTPolicy, stats: dict, co
     training statistics.
     """
     for env in envs:
-        if tuple(env.cameras) != tuple(policy.cfg.cameras):
-            raise ValueError(f"camera contract: the policy reads {policy.cfg.cameras}, {env.task.name} gives "
-                             f"{env.cameras}")
+        check_cameras(env, policy)
     references = references or [None] * len(envs)
     capture = capture or [False] * len(envs)
     blind = split_condition(condition)[1] == TOUCH_BLIND
@@ -333,6 +331,13 @@ def rollouts(envs: Sequence[sim_env.Env], policy: act.ACTPolicy, stats: dict, co
             for env, a, f in zip(envs, actions, frames)]
 
 
+def check_cameras(env: sim_env.Env, policy: act.ACTPolicy) -> None:
+    """The camera contract (Sec. III-A): the policy reads exactly the cameras the task gives."""
+    if tuple(env.cameras) != tuple(policy.cfg.cameras):
+        raise ValueError(f"camera contract: the policy reads {policy.cfg.cameras}, {env.task.name} gives "
+                         f"{env.cameras}")
+
+
 def touch_blind(obs: dict, env: sim_env.Env) -> dict:
     """The observation with each current tactile image replaced by its sensor's no-contact image (a fixed image
     per sensor and configuration, never the episode's own frame); cameras and qpos are the same objects."""
@@ -343,8 +348,32 @@ def touch_blind(obs: dict, env: sim_env.Env) -> dict:
 
 def rollout(env: sim_env.Env, policy: act.ACTPolicy, stats: dict, condition: str, seed: int, horizon: int,
             reference: EncodedReference | None = None, capture: bool = False) -> Trace:
-    """One episode: `rollouts` with a batch of one (the same actions as inside any batch)."""
-    return rollouts([env], policy, stats, condition, [seed], horizon, [reference], [capture])[0]
+    """One episode, written out plainly: the loop to read first. `rollouts` runs many in lockstep for speed
+    and gives each the actions this gives it (tests/test_evaluate.py checks every condition).
+
+    Reset to the seed; then at each policy call p, until the predicate has held for its dwell (early stop)
+    or the horizon: the observation (touch-blind: each pad's no-contact image instead), the condition's
+    future at call p (Eq. 2's tau_ref; none for the baseline), one policy call giving a normalised chunk of
+    actions, the temporal ensemble of every chunk covering call p (weight exp(-0.01 * age), Sec. III-C),
+    the action mapped back to joint targets with the training statistics, one step of the simulator.
+    """
+    check_cameras(env, policy)
+    blind = split_condition(condition)[1] == TOUCH_BLIND
+    aggregator = act.ChunkAggregator.from_config(policy.cfg)
+    obs = env.reset(seed)
+    actions, frames = [], []
+    while not env.success() and env.calls < horizon:
+        if capture:
+            frames.append(obs["images"])
+        seen = touch_blind(obs, env) if blind else obs
+        chunk = policy_chunks(policy, [seen], stats, [future_inputs(condition, reference, env.calls)])[0]
+        a = aggregator(chunk).numpy() * stats["action_std"] + stats["action_mean"]      # (8,) joint targets
+        actions.append(a.astype(np.float32))
+        obs = env.step(a)
+    if capture:
+        frames.append(obs["images"])
+    return Trace(env.success(), env.calls, np.array(actions, np.float32).reshape(-1, 8), frames,
+                 env.task.outcome(env))
 
 
 def gif_frame(images: dict[str, np.ndarray], cameras: Sequence[str], scale: int) -> Image.Image:

@@ -241,3 +241,19 @@ def test_recorded_frames_equal_what_a_rollout_renders(task, seed):
     for name, frames in ep.images.items():
         np.testing.assert_array_equal(np.stack(seen[name][::2]), frames, err_msg=name)
     assert any(f.std() > 0 for f in ep.images["tac_left"][1:] - ep.images["tac_left"][0])   # contact was seen
+
+
+def test_every_registered_task_is_trained_evaluated_reported_and_audited_under_all():
+    """One task list everywhere: `--task all` trains, evaluates and reports the registry's seven tasks in Table 1's
+    order, each with a title, and the audit knows each one's decisive bodies; the controls are in none of them."""
+    import evaluate
+    import report
+    import train
+    from tools import audit
+    tasks = list(st.TASKS)
+    assert tasks == list(ALL_TASKS)
+    assert list(train.TASK_NAMES) == tasks
+    assert evaluate.parse_tasks("all") == tasks
+    assert list(report.TASK_NAMES) == tasks and set(report.CONTROL_NAMES) == set(st.CONTROLS)
+    assert set(audit.DECISIVE) == set(tasks) and set(audit.SHORTCUTS) <= set(tasks)
+    assert not set(st.CONTROLS) & (set(train.TASK_NAMES) | set(report.TASK_NAMES))

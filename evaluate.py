@@ -24,7 +24,6 @@ import math
 import multiprocessing as mp
 import os
 import sys
-import tempfile
 import time
 import warnings
 from dataclasses import dataclass
@@ -39,15 +38,16 @@ from tqdm import tqdm
 import act
 import oracle
 import presets
+import protocol
 import record_demos
 import sim_env
 import sim_tasks
 import speedups
 import storage
 import tactile
-from report import (CONDITION_ARMS, CONDITIONS, CONTROL_NAMES, ORACLE_CONDITIONS, PROVIDERS, TASK_NAMES, TITLES,
-                    TOUCH_BLIND, VISION, RolloutResult, append_result, read_results, results_path, split_condition,
-                    write_tables)
+from protocol import (CONDITION_ARMS, CONDITIONS, ORACLE_CONDITIONS, PROVIDERS, TOUCH_BLIND, VISION, split_condition,
+                      split_episodes)
+from report import RolloutResult, append_result, read_results, results_path, write_tables
 
 @dataclass(frozen=True)
 class EvalConfig:
@@ -524,20 +524,18 @@ def provide(job: Job, policy: act.ACTPolicy, env: sim_env.Env) -> tuple[oracle.R
     def load(episode: int, seed: int) -> oracle.ReferenceTrajectory:
         return oracle.load_reference(job.data_dir, job.task, episode, seed, ocfg, policy.cfg.cameras)
 
-    if spec["provider"] == "retrieval":
+    provider = oracle.PROVIDERS["oracle" if spec["provider"] == TOUCH_BLIND else spec["provider"]]
+    if provider.plan == "library":
         library = retrieval_library(job, policy, load)
         demo = oracle.nearest_demo(first_frame_feature(policy, env.reset(job.seed)["images"]), library)
-        reference = load(demo, dict(job.future["library"])[demo])
-        return reference, {"provider": "retrieval", "camera_demo": demo, "tactile_demo": demo, "tactile_shift": 0}
-    own = load(job.episode, job.seed)
+        reference = provider.build(load(demo, dict(job.future["library"])[demo]), None, 0)
+        return reference, {"provider": spec["provider"], "camera_demo": demo, "tactile_demo": demo,
+                           "tactile_shift": 0}
     donor = load(spec["donor"], spec["donor_seed"]) if "donor" in spec else None
-    reference = {"oracle": lambda: own, TOUCH_BLIND: lambda: own,
-                 "visual-mismatch": lambda: oracle.visual_mismatch(own, donor),
-                 "tactile-mismatch": lambda: oracle.tactile_mismatch(own, donor),
-                 "tactile-shift": lambda: oracle.tactile_shift(own, spec["shift"])}[spec["provider"]]()
+    reference = provider.build(load(job.episode, job.seed), donor, spec.get("shift", 0))
     record = {"provider": spec["provider"], "tactile_shift": spec.get("shift", 0),
-              "camera_demo": spec["donor"] if spec["provider"] == "visual-mismatch" else job.episode,
-              "tactile_demo": spec["donor"] if spec["provider"] == "tactile-mismatch" else job.episode}
+              "camera_demo": spec["donor"] if provider.swaps == "camera" else job.episode,
+              "tactile_demo": spec["donor"] if provider.swaps == "tactile" else job.episode}
     return reference, record
 
 
@@ -598,18 +596,19 @@ def plan_future(condition: str, data: TaskData, episodes: Sequence[int], train_e
     base, provider = split_condition(condition)
     if base not in ORACLE_CONDITIONS:
         return {e: None for e in episodes}
-    if provider == "retrieval":
+    plan = "own" if provider == TOUCH_BLIND else oracle.PROVIDERS[provider].plan
+    if plan == "library":
         if any("goal" in data.manifest["episodes"][str(e)] for e in train_episodes):
-            raise ValueError(f"--providers retrieval: this {data.task} checkpoint trained on goal variants "
+            raise ValueError(f"--providers {provider}: this {data.task} checkpoint trained on goal variants "
                              "(afm_every_goal), whose scenes share their first frame, so nearest-first-frame "
                              "retrieval cannot choose between them; evaluate it without retrieval")
         library = [(e, data.manifest["episodes"][str(e)]["seed"]) for e in train_episodes]
         return {e: {"provider": provider, "library": library} for e in episodes}
-    if provider in ("oracle", "tactile-shift", TOUCH_BLIND):
-        extra = {"shift": cfg.tactile_shift} if provider == "tactile-shift" else {}
+    if plan in ("own", "shift"):
+        extra = {"shift": cfg.tactile_shift} if plan == "shift" else {}
         plans = {e: {"provider": provider, **extra} for e in episodes}
     else:
-        pool = next((list(s) for s in presets.split_episodes(data.task).values() if set(episodes) <= set(s)), episodes)
+        pool = next((list(s) for s in split_episodes(data.task).values() if set(episodes) <= set(s)), episodes)
         donors = oracle.derangement(pool)
         donor_seeds = data.seeds(sorted({donors[e] for e in episodes}), cfg.preset)
         plans = {e: {"provider": provider, "donor": donors[e], "donor_seed": donor_seeds[donors[e]]} for e in episodes}
@@ -691,7 +690,7 @@ def evaluate(tasks: Sequence[str], conditions: Sequence[str], episodes: Sequence
     episodes of `split` (eval: 50-99). Returns the rollouts recorded now.
     """
     jobs = [j for task in tasks for j in plan_task(
-        task, conditions, list(presets.split_episodes(task)[split] if episodes is None else episodes), cfg)]
+        task, conditions, list(split_episodes(task)[split] if episodes is None else episodes), cfg)]
     if cfg.gif:   # the first episode of the first condition (replayed, not re-recorded, if already done)
         jobs[0] = dataclasses.replace(jobs[0], gif=cfg.gif, gif_scale=cfg.gif_scale)
     todo = [j for j in jobs if j.record or j.gif]
@@ -710,46 +709,6 @@ def evaluate(tasks: Sequence[str], conditions: Sequence[str], episodes: Sequence
         log(f"wrote {cfg.gif} ({jobs[0].task} {jobs[0].condition} episode {jobs[0].episode})")
     log("wrote " + ", ".join(write_tables(cfg.results)))
     return [r for j, r in ran if j.record]
-
-
-def bench(tasks: Sequence[str], conditions: Sequence[str], episodes: Sequence[int], cfg: EvalConfig,
-          log=print) -> list[dict]:
-    """Rollout speed of each condition with 1 and `cfg.workers` workers, one episode per worker and `cfg.envs`
-    in lockstep: the real `evaluate` into a temporary results folder (worker start-up included). -> rows."""
-    rows = []
-    settings = dict.fromkeys([(1, 1), (1, cfg.envs), (cfg.workers, 1), (cfg.workers, cfg.envs)])
-    for condition in conditions:
-        for workers, envs in settings:
-            with tempfile.TemporaryDirectory(prefix="bench_") as results:
-                t0 = time.perf_counter()
-                ran = evaluate(tasks, [condition], episodes,
-                               dataclasses.replace(cfg, results=results, workers=workers, envs=envs, gif=None),
-                               log=lambda *_: None)
-                wall = time.perf_counter() - t0
-            calls = sum(r.steps for r in ran)
-            rows.append({"condition": condition, "workers": workers, "envs": envs, "rollouts": len(ran),
-                         "success": sum(r.success for r in ran), "calls": calls, "seconds": wall,
-                         "calls_per_s": calls / wall, "rollouts_per_hour": 3600 * len(ran) / wall})
-    log(f"evaluate.py --bench: preset {cfg.preset}, tasks {','.join(tasks)}, episodes {compact(episodes)}"
-        + (f", --max-calls {cfg.max_calls}" if cfg.max_calls else "") + f", on {speedups.machine()}")
-    log(f"{'condition':<13}{'workers':>8}{'envs':>6}{'rollouts':>10}{'success':>9}{'calls':>7}{'seconds':>9}"
-        f"{'calls/s':>9}{'rollouts/h':>12}")
-    for r in rows:
-        log(f"{r['condition']:<13}{r['workers']:>8}{r['envs']:>6}{r['rollouts']:>10}{r['success']:>9}{r['calls']:>7}"
-            f"{r['seconds']:>9.1f}{r['calls_per_s']:>9.1f}{r['rollouts_per_hour']:>12.0f}")
-    return rows
-
-
-def parse_tasks(text: str) -> list[str]:
-    tasks = list(TASK_NAMES) if text == "all" else [t.strip() for t in text.split(",")]
-    unknown = [t for t in tasks if t not in TITLES]
-    if unknown:
-        raise ValueError(f"--task {','.join(unknown)}: unknown task; valid: all, {', '.join(TASK_NAMES)}; "
-                         f"controls (never in 'all'): {', '.join(CONTROL_NAMES)}")
-    if set(tasks) & set(TASK_NAMES) and set(tasks) & set(CONTROL_NAMES):
-        raise ValueError(f"--task {text}: evaluate a positive control on its own (its own --results), never "
-                         "beside the seven tasks, so that no average mixes them")
-    return tasks
 
 
 def parse_conditions(text: str) -> list[str]:
@@ -780,7 +739,7 @@ def with_providers(conditions: list[str], text: str) -> list[str]:
             for p in (providers if c in ORACLE_CONDITIONS else ["oracle"])]
 
 
-def main(argv: Sequence[str] | None = None) -> int:
+def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0],
                                      formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     parser.add_argument("--task", default=None,
@@ -814,54 +773,58 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--gif", default=None, help="also write the first rollout as an animated GIF here")
     parser.add_argument("--fig2", default=None,
                         help="write Fig. 2 (the reference strip of the first selected episode's demo) here and stop")
-    parser.add_argument("--bench", action="store_true",
-                        help="print policy calls/s and rollouts/hour per condition with 1 and --workers workers, "
-                             "1 and --envs episodes each, on --episodes (default the first 8 of --split); "
-                             "nothing is recorded")
     parser.add_argument("--tables-only", action="store_true",
                         help="regenerate Table 1, Table 2 and Fig. 3 from existing JSONL without rollouts")
-    args = parser.parse_args(argv)
+    return parser.parse_args(argv)
+
+
+def checked_tasks(args: argparse.Namespace) -> list[str]:
+    """The tasks of --task, once every number flag is checked: a bad flag costs nothing."""
+    for flag, value in (("--workers", args.workers), ("--envs", args.envs), ("--max-calls", args.max_calls)):
+        if value is not None and value < 1:
+            raise ValueError(f"{flag} {value}: must be at least 1")
+    if args.tactile_shift < 0:
+        raise ValueError(f"--tactile-shift {args.tactile_shift}: must be >= 0 stored frames")
+    if args.seed < 0:
+        raise ValueError(f"--seed {args.seed}: must be >= 0")
+    tasks = protocol.parse_tasks(args.task or "put_shelf")
+    dwell = max(sim_tasks.get_task(t).dwell_calls(sim_env.SimConfig().control_hz) for t in tasks)
+    if args.max_calls is not None and args.max_calls < dwell:
+        raise ValueError(f"--max-calls {args.max_calls}: a success must persist {dwell} calls, so no rollout "
+                         f"could succeed; use at least {dwell}")
+    return tasks
+
+
+def run(args: argparse.Namespace) -> None:
+    if args.tables_only:
+        paths = write_tables(args.results, protocol.parse_tasks(args.task) if args.task else None)
+        print(open(os.path.join(args.results, "table1.md")).read())
+        print("wrote " + ", ".join(paths))
+        return
+    tasks = checked_tasks(args)
+    episodes = record_demos.parse_episodes(args.episodes) if args.episodes else None
+    if args.fig2:
+        episode = (episodes or split_episodes(tasks[0])["eval"])[0]
+        write_reference_strip(args.fig2, args.data, tasks[0], episode, args.preset)
+        print(f"wrote {args.fig2} ({tasks[0]}, episode {episode})")
+        return
+    results = args.results if args.split == "eval" else os.path.join(args.results, args.split)
+    results = os.path.join(results, f"seed{args.seed}") if args.seed else results
+    cfg = EvalConfig(preset=args.preset, data=args.data, runs=args.runs, results=results, workers=args.workers,
+                     envs=args.envs, tactile_shift=args.tactile_shift, max_calls=args.max_calls, gif=args.gif,
+                     seed=args.seed)
+    conditions = with_providers(parse_conditions(args.conditions), args.providers)
+    if args.touch_blind:
+        conditions = without_touch(conditions)
+    evaluate(tasks, conditions, episodes, cfg, split=args.split)
+    print(open(os.path.join(results, "table1.md")).read())
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """The command; a bad flag or file is one line on stderr naming it and what to do, exit status 2."""
+    args = parse_args(argv)
     try:
-        if args.tables_only:
-            paths = write_tables(args.results, parse_tasks(args.task) if args.task else None)
-            print(open(os.path.join(args.results, "table1.md")).read())
-            print("wrote " + ", ".join(paths))
-            return 0
-        for flag, value in (("--workers", args.workers), ("--envs", args.envs), ("--max-calls", args.max_calls)):
-            if value is not None and value < 1:
-                raise ValueError(f"{flag} {value}: must be at least 1")
-        if args.tactile_shift < 0:
-            raise ValueError(f"--tactile-shift {args.tactile_shift}: must be >= 0 stored frames")
-        tasks = parse_tasks(args.task or "put_shelf")
-        for task in tasks:
-            sim_tasks.get_task(task)   # tasks the simulator does not build yet are refused before any work
-        dwell = max(sim_tasks.get_task(t).dwell_calls(sim_env.SimConfig().control_hz) for t in tasks)
-        if args.max_calls is not None and args.max_calls < dwell:
-            raise ValueError(f"--max-calls {args.max_calls}: a success must persist {dwell} calls, so no rollout "
-                             f"could succeed; use at least {dwell}")
-        if args.fig2:
-            episode = (record_demos.parse_episodes(args.episodes) if args.episodes
-                       else list(presets.split_episodes(tasks[0])["eval"]))[0]
-            write_reference_strip(args.fig2, args.data, tasks[0], episode, args.preset)
-            print(f"wrote {args.fig2} ({tasks[0]}, episode {episode})")
-            return 0
-        results = args.results if args.split == "eval" else os.path.join(args.results, args.split)
-        if args.seed < 0:
-            raise ValueError(f"--seed {args.seed}: must be >= 0")
-        results = os.path.join(results, f"seed{args.seed}") if args.seed else results
-        cfg = EvalConfig(preset=args.preset, data=args.data, runs=args.runs, results=results, workers=args.workers,
-                         envs=args.envs, tactile_shift=args.tactile_shift, max_calls=args.max_calls, gif=args.gif,
-                         seed=args.seed)
-        conditions = with_providers(parse_conditions(args.conditions), args.providers)
-        if args.touch_blind:
-            conditions = without_touch(conditions)
-        episodes = record_demos.parse_episodes(args.episodes) if args.episodes else None
-        if args.bench:
-            bench(tasks, conditions,
-                  episodes or list(presets.split_episodes(tasks[0])[args.split])[:8], cfg)
-            return 0
-        evaluate(tasks, conditions, episodes, cfg, split=args.split)
-        print(open(os.path.join(results, "table1.md")).read())
+        run(args)
     except (ValueError, FileNotFoundError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2

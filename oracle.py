@@ -20,7 +20,7 @@ import json
 import os
 from dataclasses import dataclass
 from types import MappingProxyType
-from typing import Mapping, Sequence
+from typing import Callable, Mapping, Sequence
 
 import numpy as np
 
@@ -273,3 +273,26 @@ def nearest_demo(first: np.ndarray, library: Mapping[int, np.ndarray]) -> int:
     episodes = sorted(library)
     distances = [float(np.sum((library[e] - first) ** 2)) for e in episodes]
     return episodes[int(np.argmin(distances))]
+
+
+@dataclass(frozen=True)
+class Provider:
+    """How one provider plans and builds a rollout's future (evaluate.plan_future, evaluate.provide).
+
+    plan: "own" (the episode's paired demo), "donor" (another episode's demo too, by a fixed derangement of
+    the episode's split), "shift" (the paired demo and a shift in stored frames) or "library" (a training
+    demo chosen at the rollout: `build` then gets that demo as `own`).
+    """
+    plan: str
+    build: Callable[[ReferenceTrajectory, ReferenceTrajectory | None, int], ReferenceTrajectory]
+    swaps: str = ""          # "camera" or "tactile": the streams taken from the donor (the record names it)
+
+
+# The oracle (the paper's) first, then the providers beyond the paper; adding one is one entry here.
+PROVIDERS: Mapping[str, Provider] = MappingProxyType({
+    "oracle": Provider("own", lambda own, donor, k: own),
+    "visual-mismatch": Provider("donor", lambda own, donor, k: visual_mismatch(own, donor), swaps="camera"),
+    "tactile-mismatch": Provider("donor", lambda own, donor, k: tactile_mismatch(own, donor), swaps="tactile"),
+    "tactile-shift": Provider("shift", lambda own, donor, k: tactile_shift(own, k)),
+    "retrieval": Provider("library", lambda own, donor, k: own),
+})

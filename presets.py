@@ -1,5 +1,5 @@
-"""The protocol's numbers (Sec. III-C, IV-A, IV-D): the presets, each field's reason beside it, the splits,
-and `--set` trials. train.py and evaluate.py read them here, neither from the other.
+"""The protocol's numbers (Sec. III-C, IV-D): the presets, each field's reason beside it, and `--set` trials.
+train.py and evaluate.py read them here, neither from the other.
 
 `paper` holds every number of the paper; `cpu` (the default) keeps the architecture and protocol and scales
 what a 2-core laptop cannot afford; `smoke` is tiny, for tests. Every field where a preset (or a `--set`
@@ -15,20 +15,6 @@ import act
 import afm
 import sim_env
 from act import why
-
-DEV_EPISODES = list(range(100, 120))   # not in the paper: every task's development episodes for recipe choices
-
-
-def split_episodes(task: str) -> dict[str, list[int]]:
-    """Sec. IV-A: Put Shelf trains on 0-39 (40-49 dev); the others on 0-49; all evaluate on 50-99.
-
-    Our addition: episodes 100-119 are every task's development split (Put Shelf's also keeps 40-49), so
-    that recipes and settings are chosen without touching the evaluation episodes 50-99.
-    """
-    if task == "put_shelf":
-        return {"train": list(range(0, 40)), "dev": list(range(40, 50)) + DEV_EPISODES, "eval": list(range(50, 100))}
-    return {"train": list(range(0, 50)), "dev": DEV_EPISODES, "eval": list(range(50, 100))}
-
 
 # ----------------------------------------------------------------------------- presets
 

@@ -28,63 +28,12 @@ from typing import Sequence
 from PIL import Image, ImageDraw, ImageFont
 
 import storage
+from protocol import (ALL_CONDITIONS, CONDITIONS, MODEL_OF, PROVIDER_CONDITIONS, PROVIDERS, TASK_NAMES, TITLES,
+                      TOUCH_BLIND, TOUCH_BLIND_CONDITIONS, VISION, VISION_LABEL, condition_label, split_condition)
 
-# Condition keys (CLI) -> Table 1 column names, in the paper's column order (Sec. IV-C).
-CONDITIONS = {
-    "act": "UniVTAC-ACT*",
-    "zero-train": "AFM Zero-Train",
-    "ifm": "IFM",
-    "forced-zero": "AFM Forced-Zero",
-    "oracle": "AFM Oracle",
-}
-# Beyond the paper: UniVTAC's vision-only ACT, the baseline trained without tactile streams (act.tactile = ()).
-VISION = "vision"
-VISION_LABEL = "ACT vision-only"
-# Condition -> the arm whose checkpoint it loads (Sec. IV-C): Forced-Zero is the AFM Oracle checkpoint.
-CONDITION_ARMS = {"act": "act", "zero-train": "zero-train", "ifm": "ifm", "forced-zero": "afm", "oracle": "afm",
-                  VISION: "act"}
-ORACLE_CONDITIONS = ("ifm", "oracle")   # given the paired demo's frames at evaluation
-# Future providers beyond the paper (oracle.py), each given to the AFM ('oracle') and the IFM checkpoint;
-# results go to <condition>@<provider>.jsonl, the oracle keeps the plain condition names.
-PROVIDERS = ("oracle", "visual-mismatch", "tactile-mismatch", "tactile-shift", "retrieval")
-MODEL_OF = {"oracle": "AFM", "ifm": "IFM"}
-PROVIDER_CONDITIONS = tuple(f"{c}@{p}" for p in PROVIDERS[1:] for c in ORACLE_CONDITIONS)
-# Beyond the paper: any condition with every current tactile image replaced by its sensor's no-contact image
-# (tactile.no_contact_image); the oracle-fed ones keep their oracle future. Results: <condition>@touch-blind.jsonl.
-TOUCH_BLIND = "touch-blind"
-TOUCH_BLIND_CONDITIONS = tuple(f"{c}@{TOUCH_BLIND}" for c in CONDITIONS)
-ALL_CONDITIONS = (*CONDITIONS, *PROVIDER_CONDITIONS, *TOUCH_BLIND_CONDITIONS, VISION)
-
-
-def split_condition(condition: str) -> tuple[str, str]:
-    """'oracle@retrieval' -> ('oracle', 'retrieval'); a Table 1 condition -> (itself, 'oracle')."""
-    base, _, provider = condition.partition("@")
-    return base, provider or "oracle"
-
-
-def condition_label(condition: str) -> str:
-    base, provider = split_condition(condition)
-    if base == VISION:
-        return VISION_LABEL
-    if provider == TOUCH_BLIND:
-        return f"{CONDITIONS[base]} ({TOUCH_BLIND})"
-    return CONDITIONS[base] if provider == "oracle" else f"{MODEL_OF[base]} ({provider})"
 BASELINE = "act"
 FAMILY = ("zero-train", "ifm", "forced-zero", "oracle")  # Table 2 / Fig. 3 columns
 FAMILY_SHORT = {"zero-train": "Zero-Train", "ifm": "IFM", "forced-zero": "Forced-Zero", "oracle": "Oracle"}
-# Task keys -> Table 1 row names, in the paper's row order.
-TASK_NAMES = {
-    "put_shelf": "Put Shelf",
-    "pull_out_key": "Pull Out Key",
-    "lift_bottle": "Lift Bottle",
-    "insert_hdmi": "Insert HDMI",
-    "insert_hole": "Insert Hole",
-    "insert_tube": "Insert Tube",
-    "lift_can": "Lift Can",
-}
-# Positive controls (not in the paper): evaluated like a task, never in "all" nor in a seven-task average.
-CONTROL_NAMES = {"put_shelf_choice": "Put Shelf Choice (control)"}
-TITLES = {**TASK_NAMES, **CONTROL_NAMES}
 MISSING = "–"  # a cell with no rollouts yet
 
 
@@ -860,9 +809,20 @@ def table_tasks(results_dir: str) -> list[str]:
 
 def write_tables(results_dir: str, tasks: Sequence[str] | None = None,
                  cfg: TableConfig = TableConfig()) -> list[str]:
-    """Regenerate table1.{md,tex}, table2.{md,tex}, pairs.{md,tex} and fig3_family.png in results_dir, and
-    table3.{md,tex} with fig_providers.png once a provider beyond the oracle has rollouts, touch.{md,tex} once a
-    touch-blind or vision-only one has; returns their paths. tasks=None: `table_tasks`."""
+    """Regenerate every table and figure of `table_outputs` in results_dir; returns their paths."""
+    paths = []
+    for name, data in table_outputs(results_dir, tasks, cfg).items():
+        path = os.path.join(results_dir, name)
+        storage.atomic_write_bytes(path, data)
+        paths.append(path)
+    return paths
+
+
+def table_outputs(results_dir: str, tasks: Sequence[str] | None = None,
+                  cfg: TableConfig = TableConfig()) -> dict[str, bytes]:
+    """File name (relative to results_dir) -> bytes: table1.{md,tex}, table2.{md,tex}, pairs.{md,tex} and
+    fig3_family.png, and table3.{md,tex} with fig_providers.png once a provider beyond the oracle has rollouts,
+    touch.{md,tex} once a touch-blind or vision-only one has, and so on. tasks=None: `table_tasks`."""
     sources = read_sources(results_dir)
     t = (tally_sources(results_dir, sources) if sources
          else tally(results_dir, table_tasks(results_dir) if tasks is None else tasks))
@@ -896,10 +856,5 @@ def write_tables(results_dir: str, tasks: Sequence[str] | None = None,
             png = io.BytesIO()
             chart.save(png, format="PNG")
             outputs[os.path.join(task, "curves.png")] = png.getvalue()
-    paths = []
-    for name, data in outputs.items():
-        path = os.path.join(results_dir, name)
-        storage.atomic_write_bytes(path, data)
-        paths.append(path)
-    return paths
+    return outputs
 

@@ -180,6 +180,14 @@ class Task:
     a dict of whatever the predicate and the expert need (body ids, targets).
     """
     name: str = ""
+    title: str = ""                       # its row name in Table 1 and every table
+    # Sec. IV-A: demos 0-49 train, 50-99 evaluate; ours: 100-119 are the development episodes on which
+    # recipes and settings are chosen, so that 50-99 are never looked at before the final run
+    splits: dict[str, range | tuple[int, ...]] = {"train": range(0, 50), "dev": range(100, 120),
+                                                  "eval": range(50, 100)}
+    # display name -> (scene key, link or None for the whole body) of each body whose pose the predicate
+    # judges: tools/audit.py checks that each is visible to the head camera at the training image size
+    decisive: dict[str, tuple[str, int | None]] = {}
     cameras: tuple[str, ...] = ("cam_high",)
     # cam_high, fixed (up = +z): above and behind the robot's left shoulder, ~40 deg down, fitted per task so
     # every randomised start and goal and the gripper's path stay in frame at the largest scale (6-7 mm/px

@@ -73,6 +73,10 @@ class PutShelf(Task):
     Version 1 judged one instant and "released" by the two finger links only.
     """
     name = "put_shelf"
+    title = "Put Shelf"
+    decisive = {"bottle": ("bottle", None), "shelf board": ("board", None)}
+    # Sec. IV-A: Put Shelf trains on 0-39 and keeps 40-49 for development (ours adds 100-119)
+    splits = {"train": range(0, 40), "dev": (*range(40, 50), *range(100, 120)), "eval": range(50, 100)}
     head_camera = dict(eye=(-0.150, 0.558, 0.848), target=(0.478, 0.031, 0.160), fov=25.0)
     horizon = 150
     predicate_text = ("bottle within (x 0.02, y 0.01, z 0.01) of the compartment centre on the board, tilt < 15 deg, "
@@ -156,6 +160,8 @@ class PutShelfChoice(PutShelf):
     so a bottle placed in another compartment (0.106 away) fails.
     """
     name = "put_shelf_choice"
+    title = "Put Shelf Choice (control)"
+    splits = Task.splits                  # the control trains on 0-49, as the other tasks
     predicate_text = ("Put Shelf's predicate relative to the target compartment (one of three, drawn from the seed, "
                       "shown by nothing in the scene)")
     n_compartments = 3
@@ -201,6 +207,7 @@ class PullOutKey(Task):
       - both fingers touch the key (the gripper still holds it).
     """
     name = "pull_out_key"
+    title = "Pull Out Key"
     # closer than the others, so the bow's 15-35 deg shows (~34 px): the gripper is out of frame above 0.2 m
     head_camera = dict(eye=(0.129, 0.320, 0.480), target=(0.490, 0.017, 0.085), fov=25.0)
     horizon = 150
@@ -211,6 +218,7 @@ class PullOutKey(Task):
     turn_limit, pull_limit = 1.2, 0.06                # rad, m: the joints' ranges, held exactly too
     turn_friction, pull_friction = 0.15, 1.0          # N m, N: detent friction
     TURN, PULL = 0, 1
+    decisive = {"key": ("lock", PULL), "lock": ("lock", -1)}
 
     def urdf(self) -> str:
         t, (bx, by, bz) = self.lock_top, self.bow_half
@@ -331,6 +339,8 @@ class LiftBottle(Task):
       - released: no robot link touches it, and it moves slower than 2 cm/s (it stands by itself).
     """
     name = "lift_bottle"
+    title = "Lift Bottle"
+    decisive = {"bottle": ("bottle", None), "target marker": ("marker", None), "wall": ("wall", None)}
     head_camera = dict(eye=(0.062, 0.640, 0.899), target=(0.481, 0.042, 0.169), fov=25.0)
     horizon = 150
     predicate_text = ("bottle lifted >= 2 cm at some call, then its centre within 5 mm (xy) of the wall target, axis.z > 0.99, "
@@ -529,6 +539,8 @@ class InsertHDMI(InsertionTask):
         had no held clause: a plug let go 6 mm above the port fell in and passed).
     """
     name = "insert_hdmi"
+    title = "Insert HDMI"
+    decisive = {"plug": ("held", None), "port": ("fixture", None)}
     head_camera = dict(eye=(-0.030, 0.436, 0.757), target=(0.486, 0.003, 0.191), fov=25.0)
     horizon = 150
     predicate_text = "plug tip within 5 mm of the port axis, >= 5 mm deep (of 10), axis cos > 0.99, held, slip < 1 cm; for 1 s"
@@ -584,6 +596,8 @@ class InsertHole(InsertionTask):
         nominal grasp (grasp target 35 mm below the top).
     """
     name = "insert_hole"
+    title = "Insert Hole"
+    decisive = {"peg": ("held", None), "hole block": ("fixture", None)}
     head_camera = dict(eye=(-0.097, 0.514, 0.813), target=(0.485, 0.026, 0.175), fov=25.0)
     horizon = 150
     predicate_text = "peg end within 1 cm of the hole axis, >= 4 cm deep, axis cos > 0.99, held, slip < 4 cm; for 1 s"
@@ -624,6 +638,8 @@ class InsertTube(InsertionTask):
     Cameras: cam_high and cam_wrist.
     """
     name = "insert_tube"
+    title = "Insert Tube"
+    decisive = {"tube": ("held", None), "slot": ("fixture", None)}
     head_camera = dict(eye=(-0.060, 0.480, 0.798), target=(0.498, 0.011, 0.187), fov=25.0)
     cameras = ("cam_high", "cam_wrist")
     horizon = 150
@@ -668,6 +684,8 @@ class LiftCan(Task):
     Version 1 judged one instant and "released" by the two finger links only.
     """
     name = "lift_can"
+    title = "Lift Can"
+    decisive = {"can": ("can", None)}
     head_camera = dict(eye=(-0.165, 0.505, 0.836), target=(0.433, 0.004, 0.181), fov=25.0)
     cameras = ("cam_high", "cam_wrist")
     horizon = 150

@@ -28,7 +28,6 @@ import json
 import math
 import os
 import sys
-import tempfile
 import time
 from dataclasses import dataclass, field
 from typing import Iterator
@@ -41,12 +40,12 @@ import act
 import afm
 import oracle
 import presets
+import protocol
 import record_demos
 import sim_tasks
 import storage
-from speedups import conv_weights_in_run_layout, keep_freed_memory, machine
+from speedups import conv_weights_in_run_layout, keep_freed_memory
 
-TASK_NAMES = tuple(sim_tasks.TASKS)   # registered in the paper's Table 1 row order
 ARMS = act.ARMS                        # act = UniVTAC-ACT*, then the AFM family
 
 
@@ -321,7 +320,7 @@ def build_optimizer(model: act.ACTPolicy, st: Stage):
 # ----------------------------------------------------------------------------- checkpoints
 
 SOURCE_FILES = ("storage.py", "sim_env.py", "sim_tasks.py", "record_demos.py", "tactile.py", "oracle.py", "afm.py", "act.py",
-                "train.py")
+                "presets.py", "protocol.py", "train.py")
 
 
 def code_version() -> str:
@@ -483,7 +482,7 @@ def train(arm: str, task: str, preset: presets.Preset, data_dir: str, runs: str,
                          f"{preset.baseline_preset}`")
     run = run_paths(runs, preset, task, st, seed)
     os.makedirs(run.out_dir, exist_ok=True)
-    scenes = [int(e) for e in (presets.split_episodes(task)["train"] if episodes is None else episodes)]
+    scenes = [int(e) for e in (protocol.split_episodes(task)["train"] if episodes is None else episodes)]
     episodes = goal_variants(task, scenes) if preset.afm_every_goal and st.from_baseline else scenes
     if resume and already_trained(run, st, task, preset, episodes):
         log(f"[{arm} {task}] {run.final} is already trained to step {st.steps}: nothing to resume")
@@ -641,45 +640,12 @@ def ensure_demos(task: str, preset: presets.Preset, data_dir: str, episodes, wor
         record_demos.record(task, missing, data_dir, presets.sim_config(preset), workers=workers)
 
 
-BENCH_WARMUP = 3   # first steps of a benchmark excluded (allocator, oneDNN primitive creation)
-
-
-def bench(preset: presets.Preset, task: str, arms: tuple[str, ...], steps: int, log=print) -> dict[str, dict]:
-    """Training speed of each arm at `preset`: the real loop of `train` on 2 demos recorded into a temporary
-    folder, timed from step BENCH_WARMUP to `steps`. -> arm -> {'sec_per_step', 'samples_per_s', 'batch'}."""
-    if steps <= BENCH_WARMUP:
-        raise ValueError(f"--steps {steps}: a benchmark times the steps after the first {BENCH_WARMUP}; "
-                         f"use at least {BENCH_WARMUP + 1}")
-    timed = dataclasses.replace(preset, diag_every=1, ckpt_every=steps)
-    out = {}
-    with tempfile.TemporaryDirectory(prefix="bench_") as root:
-        data, runs = os.path.join(root, "data"), os.path.join(root, "runs")
-        record_demos.record(task, [0, 1], data, presets.sim_config(preset), workers=1)
-        for arm in ("act",) + tuple(a for a in arms if a != "act"):    # the AFM family starts from a baseline
-            train(arm, task, timed, data, runs, steps=steps, episodes=[0, 1], log=lambda *_: None)
-            with open(os.path.join(storage.run_dir(runs, preset.name, task, arm), "log.jsonl")) as f:
-                at = {r["step"]: r["sec_per_step"] * r["step"] for r in map(json.loads, f)}   # seconds since start
-            sec = (at[steps] - at[BENCH_WARMUP]) / (steps - BENCH_WARMUP)
-            micro, accum = batch_layout(stage(preset, arm), 1)
-            out[arm] = {"sec_per_step": sec, "samples_per_s": micro * accum / sec, "batch": micro * accum}
-    log(f"train.py --bench: preset {preset.name}, task {task}, steps {BENCH_WARMUP + 1}-{steps} timed, "
-        f"{torch.get_num_threads()} torch threads, on {machine()}")
-    log(f"{'arm':<12}{'batch':>6}{'s/step':>10}{'samples/s':>12}")
-    for arm in arms:
-        r = out[arm]
-        log(f"{arm:<12}{r['batch']:>6}{r['sec_per_step']:>10.3f}{r['samples_per_s']:>12.1f}")
-    return {a: out[a] for a in arms}
-
-
 def parse_args(argv=None) -> argparse.Namespace:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
                                  formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    ap.add_argument("--arm", choices=(*ARMS, "all"),
+    ap.add_argument("--arm", required=True, choices=(*ARMS, "all"),
                     help="act = UniVTAC-ACT* baseline; afm, ifm, zero-train; all = the four, baseline first")
-    ap.add_argument("--bench", action="store_true",
-                    help="print samples/s of each --arm (default all) at --preset on 2 fresh demos of --task "
-                         "(--steps, default 20; nothing is kept)")
-    ap.add_argument("--task", default="put_shelf", choices=(*TASK_NAMES, *sim_tasks.CONTROLS, "all"),
+    ap.add_argument("--task", default="put_shelf", choices=(*protocol.TASK_NAMES, *protocol.CONTROL_NAMES, "all"),
                     help="a task, a positive control (never part of 'all'), or all seven tasks")
     ap.add_argument("--preset", default="cpu", choices=sorted(presets.PRESETS))
     ap.add_argument("--data", default="data", help="demo folder (data/<task>/episode_<e>.hdf5 + manifest.json)")
@@ -695,12 +661,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
                     help="override a preset field for a recipe trial, e.g. --set act.backbone_norm=group "
                          "(printed with the deviations, stored in the checkpoint; give such runs their own --runs)")
-    args = ap.parse_args(argv)
-    if args.arm is None and not args.bench:
-        raise ValueError("--arm is required: act, afm, ifm, zero-train or all (or --bench)")
-    return args
-
-
+    return ap.parse_args(argv)
 
 
 def run_task(args: argparse.Namespace, preset: presets.Preset, task: str, arms: tuple[str, ...]) -> None:
@@ -709,7 +670,7 @@ def run_task(args: argparse.Namespace, preset: presets.Preset, task: str, arms: 
     if args.episodes:
         episodes = needed = record_demos.parse_episodes(args.episodes)
     else:   # the training split, the development and evaluation oracles, so evaluate.py finds its demos too
-        splits = presets.split_episodes(task)
+        splits = protocol.split_episodes(task)
         episodes = splits["train"]
         needed = sorted(set(episodes) | set(splits["dev"]) | set(splits["eval"]))
     if preset.afm_every_goal:
@@ -755,13 +716,8 @@ def run(args: argparse.Namespace) -> None:
         for name, (paper, here) in presets.deviations(preset).items():
             why = presets.reason(name)
             print(f"  {name}: {paper} -> {here}" + (f"  ({why})" if why else ""))
-    arms = ARMS if args.arm in ("all", None) else (args.arm,)
-    if args.bench:
-        if args.task == "all":
-            raise ValueError("--bench --task all: a benchmark times one task; name it, e.g. --task put_shelf")
-        bench(preset, args.task, arms, args.steps or 20)
-        return
-    for task in TASK_NAMES if args.task == "all" else (args.task,):
+    arms = ARMS if args.arm == "all" else (args.arm,)
+    for task in protocol.parse_tasks(args.task):
         run_task(args, preset, task, arms)
 
 

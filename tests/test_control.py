@@ -14,6 +14,7 @@ import act
 import afm
 import evaluate as ev
 import presets
+import protocol
 import report
 import record_demos
 import sim_env
@@ -35,11 +36,11 @@ SIM = sim_env.SimConfig(image_size=(32, 32), tactile=(32, 32))
 def test_control_is_registered_apart_from_the_seven_tasks():
     assert CONTROL in st.CONTROLS and CONTROL not in st.TASKS
     assert st.get_task(CONTROL).name == CONTROL
-    assert CONTROL not in train.TASK_NAMES and CONTROL not in ev.parse_tasks("all")
-    assert presets.split_episodes(CONTROL) == {"train": list(range(50)), "dev": list(range(100, 120)),
-                                             "eval": list(range(50, 100))}
+    assert CONTROL not in protocol.TASK_NAMES and CONTROL not in protocol.parse_tasks("all")
+    assert protocol.split_episodes(CONTROL) == {"train": list(range(50)), "dev": list(range(100, 120)),
+                                              "eval": list(range(50, 100))}
     with pytest.raises(ValueError, match="on its own"):
-        ev.parse_tasks(f"put_shelf,{CONTROL}")
+        protocol.parse_tasks(f"put_shelf,{CONTROL}")
 
 
 @pytest.mark.parametrize("seed", [0, 7])

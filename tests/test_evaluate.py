@@ -20,6 +20,7 @@ import act
 import evaluate as ev
 import oracle
 import presets
+import protocol
 import report
 import record_demos
 import sim_env
@@ -28,7 +29,7 @@ import speedups
 import storage
 import train
 from evaluate import EvalConfig
-from report import CONDITIONS
+from protocol import CONDITIONS
 
 TASK = "lift_bottle"
 SMOKE = presets.PRESETS["smoke"]
@@ -210,11 +211,11 @@ def test_batched_rollouts_equal_single_rollouts_bitwise(bench, condition):
     _, data, _ = bench
     policy, stats = load_policy(bench, condition)
     with torch.no_grad():
-        if condition in report.ORACLE_CONDITIONS:
+        if condition in protocol.ORACLE_CONDITIONS:
             policy.future.slot_gate.fill_(1.0)                 # the future reaches the actions
     seed = storage.load_manifest(data, TASK)["episodes"]["50"]["seed"]
     refs = ([ev.EncodedReference.encode(policy, reference(bench, policy)[0])] * 3
-            if condition in report.ORACLE_CONDITIONS else [None] * 3)
+            if condition in protocol.ORACLE_CONDITIONS else [None] * 3)
     seeds, horizons = [seed, seed + 1, seed + 2], [4, 2, 4]
     with sim_tasks.make_env(TASK, SIM) as env:
         single = [ev.rollout(env, policy, stats, condition, s, h, r) for s, h, r in zip(seeds, horizons, refs)]
@@ -310,14 +311,15 @@ def test_jobs_are_grouped_per_condition_and_spread_over_workers():
 
 
 def test_bench_prints_one_row_per_condition_and_setting(bench, capsys):
-    """evaluate.py --bench at smoke size: rows for 1 and 2 workers x 1 and 2 envs, nothing recorded."""
+    """tools.bench evaluate at smoke size: rows for 1 and 2 workers x 1 and 2 envs, nothing recorded."""
+    from tools import bench as tools_bench
     root, data, runs = bench
     before = sorted(os.listdir(root))
-    assert ev.main(["--bench", "--preset", "smoke", "--data", data, "--runs", runs, "--task", TASK,
-                    "--conditions", "act,oracle", "--episodes", "0,50", "--envs", "2", "--max-calls", "10"]) == 0
+    assert tools_bench.main(["evaluate", "--preset", "smoke", "--data", data, "--runs", runs, "--task", TASK,
+                             "--conditions", "act,oracle", "--episodes", "0,50", "--envs", "2", "--max-calls", "10"]) == 0
     lines = capsys.readouterr().out.splitlines()
     header = next(i for i, ln in enumerate(lines) if ln.startswith("condition"))
-    assert lines[header - 1].startswith("evaluate.py --bench") and lines[header - 1].endswith(f"on {speedups.machine()}")
+    assert lines[header - 1].startswith("tools.bench evaluate") and lines[header - 1].endswith(f"on {speedups.machine()}")
     rows = [ln.split() for ln in lines[header + 1:]]
     assert [(r[0], r[1], r[2]) for r in rows] == [(c, w, e) for c in ("act", "oracle")
                                                   for w, e in (("1", "1"), ("1", "2"), ("2", "1"), ("2", "2"))]
@@ -332,7 +334,7 @@ def test_every_provider_runs_end_to_end_and_records_what_it_gave(bench, tmp_path
     mine = str(tmp_path / "data")
     shutil.copytree(data, mine)
     record_demos.record(TASK, [51], mine, SIM, workers=1)                # the donor of episode 50 (derangement of 50-99)
-    conditions = ev.with_providers(["act", "ifm", "oracle"], ",".join(report.PROVIDERS))
+    conditions = ev.with_providers(["act", "ifm", "oracle"], ",".join(protocol.PROVIDERS))
     assert conditions[:3] == ["act", "ifm", "ifm@visual-mismatch"] and len(conditions) == 11
     cfg = EvalConfig(preset="smoke", data=mine, runs=runs, results=str(tmp_path / "results"), workers=1,
                      max_calls=MAX_CALLS)

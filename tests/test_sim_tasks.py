@@ -18,7 +18,8 @@ import sim_env
 import sim_tasks as st
 import storage
 
-ALL_TASKS = ("put_shelf", "pull_out_key", "lift_bottle", "insert_hdmi", "insert_hole", "insert_tube", "lift_can")
+PAPER_TASKS = ("put_shelf", "pull_out_key", "lift_bottle", "insert_hdmi", "insert_hole", "insert_tube", "lift_can")
+ALL_TASKS = tuple(st.TASKS)
 TWO_CAMERA_TASKS = ("insert_tube", "lift_can")
 
 
@@ -37,7 +38,7 @@ def hold_initial_joints(env):
 
 
 def test_all_seven_tasks_are_registered_in_the_papers_order():
-    assert tuple(st.TASKS) == ALL_TASKS
+    assert ALL_TASKS[:7] == PAPER_TASKS
 
 
 def test_unknown_task_is_a_one_line_error():
@@ -243,17 +244,24 @@ def test_recorded_frames_equal_what_a_rollout_renders(task, seed):
     assert any(f.std() > 0 for f in ep.images["tac_left"][1:] - ep.images["tac_left"][0])   # contact was seen
 
 
-def test_every_registered_task_is_trained_evaluated_reported_and_audited_under_all():
-    """One task list everywhere: `--task all` trains, evaluates and reports the registry's seven tasks in Table 1's
-    order, each with a title, and the audit knows each one's decisive bodies; the controls are in none of them."""
+def test_every_registered_task_is_trained_evaluated_reported_and_audited_under_all(monkeypatch):
+    """One task list everywhere: `--task all` trains, evaluates and reports the registry's tasks in Table 1's
+    order, each with its class's title and splits, and the audit reads each one's decisive bodies from its
+    class; the controls are in none of them."""
     import evaluate
-    import report
+    import protocol
     import train
     from tools import audit
     tasks = list(st.TASKS)
-    assert tasks == list(ALL_TASKS)
-    assert list(train.TASK_NAMES) == tasks
-    assert evaluate.parse_tasks("all") == tasks
-    assert list(report.TASK_NAMES) == tasks and set(report.CONTROL_NAMES) == set(st.CONTROLS)
-    assert set(audit.DECISIVE) == set(tasks) and set(audit.SHORTCUTS) <= set(tasks)
-    assert not set(st.CONTROLS) & (set(train.TASK_NAMES) | set(report.TASK_NAMES))
+    trained = []
+    monkeypatch.setattr(train, "run_task", lambda args, preset, task, arms: trained.append(task))
+    train.run(train.parse_args(["--arm", "act", "--task", "all"]))
+    assert trained == tasks
+    assert evaluate.checked_tasks(evaluate.parse_args(["--task", "all"])) == tasks
+    assert protocol.TASK_NAMES == {t: st.TASKS[t].title for t in tasks} and all(protocol.TASK_NAMES.values())
+    assert set(protocol.CONTROL_NAMES) == set(st.CONTROLS)
+    for task in tasks:
+        assert set(protocol.split_episodes(task)) == {"train", "dev", "eval"}
+        assert st.TASKS[task].decisive, task
+    assert set(audit.SHORTCUTS) <= set(tasks)
+    assert not set(st.CONTROLS) & set(protocol.TASK_NAMES)

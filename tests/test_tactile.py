@@ -317,7 +317,8 @@ def test_bad_input_errors(rig):
 def test_gallery_cli_writes_small_png(tmp_path):
     from PIL import Image
     out = tmp_path / "gallery.png"
-    assert T.main(["--gallery", str(out)], sim_env.panda_rig) == 0
+    from tools import tactile_images
+    assert tactile_images.main(["--gallery", str(out)]) == 0
     img = Image.open(out)
     assert img.size[0] > 7 * 128 and os.path.getsize(out) < 200 * 1024
     assert len(np.unique(np.asarray(img).reshape(-1, 3), axis=0)) > 1000       # real images, not blank panels

@@ -15,6 +15,7 @@ import act
 import evaluate as ev
 import oracle
 import presets
+import protocol
 import sim_tasks
 import speedups
 import storage
@@ -377,12 +378,12 @@ def test_frozen_future_encoders_keep_the_two_camera_fusion_mlp_trainable(tmp_pat
 
 def test_development_split_never_overlaps_training_or_evaluation():
     """Recipes are chosen on dev episodes (100-119, Put Shelf also 40-49), never on the evaluation episodes."""
-    for task in train.TASK_NAMES:
-        s = presets.split_episodes(task)
-        assert set(presets.DEV_EPISODES) <= set(s["dev"])
+    for task in protocol.TASK_NAMES:
+        s = protocol.split_episodes(task)
+        assert set(range(100, 120)) <= set(s["dev"])
         assert not set(s["dev"]) & set(s["train"]) and not set(s["dev"]) & set(s["eval"])
         assert not set(s["train"]) & set(s["eval"]) and s["eval"] == list(range(50, 100))
-    assert presets.split_episodes("put_shelf")["dev"][:10] == list(range(40, 50))
+    assert protocol.split_episodes("put_shelf")["dev"][:10] == list(range(40, 50))
 
 
 def test_group_norm_backbones_build_train_and_stay_frozen_in_the_afm_family(trained, tmp_path):
@@ -500,8 +501,9 @@ def test_keeping_freed_memory_changes_no_bit(trained, tmp_path):
 
 
 def test_bench_times_every_arm_on_the_real_loop(capsys):
-    """train.py --bench at smoke size: one row per arm with positive s/step and samples/s = batch / s/step."""
-    rows = train.bench(SMOKE, TASK, train.ARMS, steps=train.BENCH_WARMUP + 1)
+    """tools.bench train at smoke size: one row per arm with positive s/step and samples/s = batch / s/step."""
+    from tools import bench
+    rows = bench.bench_train(SMOKE, TASK, train.ARMS, steps=bench.BENCH_WARMUP + 1)
     assert list(rows) == list(train.ARMS)
     for arm, r in rows.items():
         assert r["sec_per_step"] > 0 and r["batch"] == (SMOKE.act_batch if arm == "act" else SMOKE.effective_batch)
@@ -510,4 +512,4 @@ def test_bench_times_every_arm_on_the_real_loop(capsys):
     assert printed[1].split() == ["arm", "batch", "s/step", "samples/s"] and len(printed) == 2 + len(train.ARMS)
     assert printed[0].endswith(f"on {speedups.machine()}") and "cores, torch" in printed[0]   # names its machine
     with pytest.raises(ValueError, match="--steps"):
-        train.bench(SMOKE, TASK, ("act",), steps=train.BENCH_WARMUP)
+        bench.bench_train(SMOKE, TASK, ("act",), steps=bench.BENCH_WARMUP)

@@ -106,18 +106,6 @@ SHORTCUTS = {
 }
 
 
-# (scene key, link or None for the base) of the bodies whose pose the predicate judges, per task
-DECISIVE = {
-    "put_shelf": {"bottle": ("bottle", None), "shelf board": ("board", None)},
-    "pull_out_key": {"key": ("lock", st.PullOutKey.PULL), "lock": ("lock", -1)},
-    "lift_bottle": {"bottle": ("bottle", None), "target marker": ("marker", None), "wall": ("wall", None)},
-    "insert_hdmi": {"plug": ("held", None), "port": ("fixture", None)},
-    "insert_hole": {"peg": ("held", None), "hole block": ("fixture", None)},
-    "insert_tube": {"tube": ("held", None), "slot": ("fixture", None)},
-    "lift_can": {"can": ("can", None)},
-}
-
-
 def decisive_pixels(env) -> dict[str, int]:
     """Pixels of cam_high (at env.sim.image_size) that show each decisive object, from the segmentation mask."""
     h, w = env.sim.image_size
@@ -129,7 +117,7 @@ def decisive_pixels(env) -> dict[str, int]:
                                       physicsClientId=env.client)[4]).reshape(h, w)
     body, link = seg & ((1 << 24) - 1), (seg >> 24) - 1
     out = {}
-    for name, (key, want_link) in DECISIVE[env.task.name].items():
+    for name, (key, want_link) in env.task.decisive.items():
         mask = (body == env.scene[key]) & (seg >= 0)
         out[name] = int((mask & (link == want_link)).sum() if want_link is not None else mask.sum())
     return out

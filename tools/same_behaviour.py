@@ -5,7 +5,8 @@
 In each tree (one torch thread, so the bits do not depend on the machine's
 cores) it runs the commands a user runs: record three put_shelf demos at the
 smoke preset, train the baseline and AFM on two of them, roll out act and
-oracle on the third with a GIF. Then it compares the demo files and the
+oracle on the third with a GIF, then the oracle with every other future
+provider and both touch-blind. Then it compares the demo files and the
 manifest byte for byte, every tensor of every checkpoint (model and optimizer;
 the files themselves differ, they carry the code version), the normalisation,
 the training logs (less the timings) and the rollout records and GIFs (the GIF
@@ -36,6 +37,11 @@ def run_pipeline(code: str, out: str) -> None:
     commands += [["evaluate.py", "--task", TASK, "--conditions", c, "--episodes", "50", "--preset", "smoke",
                   "--data", data, "--runs", runs, "--results", results, "--workers", "1", "--envs", "1",
                   "--gif", os.path.join(out, c + ".gif")] for c in ("act", "oracle")]
+    smoke_eval = ["--task", TASK, "--preset", "smoke", "--data", data, "--runs", runs, "--results", results + "_short",
+                  "--workers", "1", "--envs", "2", "--max-calls", "20"]      # their own folder: another horizon
+    commands += [["evaluate.py", *smoke_eval, "--conditions", "oracle", "--episodes", "1,50", "--providers",
+                  "visual-mismatch,tactile-mismatch,tactile-shift,retrieval"],
+                 ["evaluate.py", *smoke_eval, "--conditions", "act,oracle", "--episodes", "50", "--touch-blind"]]
     for command in commands:
         done = subprocess.run([sys.executable, *command], cwd=code, env=env, capture_output=True, text=True)
         if done.returncode:
@@ -77,9 +83,14 @@ def digest(out: str) -> dict:
         d[f"{arm}/log.jsonl"] = sha(json.dumps(lines).encode())
     for condition in ("act", "oracle"):
         d[f"rollout/{condition}.gif"] = sha(open(os.path.join(out, condition + ".gif"), "rb").read())
-        records = [{k: v for k, v in json.loads(ln).items() if k not in ("checkpoint", "seconds")}
-                   for ln in open(os.path.join(out, "results", TASK, condition + ".jsonl"))]
-        d[f"rollout/{condition}.jsonl"] = sha(json.dumps(records).encode())
+    for results in ("results", "results_short"):
+        folder = os.path.join(out, results, TASK)
+        for name in sorted(os.listdir(folder)):
+            if name.endswith(".jsonl"):
+                records = [{k: v for k, v in json.loads(ln).items() if k not in ("checkpoint", "seconds")}
+                           for ln in open(os.path.join(folder, name))]
+                d[f"{results}/{name}"] = sha(json.dumps(records).encode())
+        d[f"{results}/mapping.json"] = sha(open(os.path.join(folder, "mapping.json"), "rb").read())
     return d
 
 

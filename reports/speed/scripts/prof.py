@@ -4,13 +4,13 @@ weights; with `ops`, the top table and then aten::copy_, aten::bernoulli_ and at
 calling ops; LAYOUT (layouts.py: per_layer, as train.py, contiguous or channels_last) the conv weights' order."""
 import sys, os
 sys.path.insert(0, os.getcwd())
-import torch, presets, speedups, train, act
+import torch, presets, protocol, speedups, train, act
 import layouts
 from torch.profiler import profile, ProfilerActivity
 task = sys.argv[1]
 speedups.keep_freed_memory()   # as train.py's loop (since commit b4e52aa)
 preset = presets.PRESETS["cpu"]
-demos, _ = train.load_demos("data", task, presets.split_episodes(task)["train"], preset)
+demos, _ = train.load_demos("data", task, protocol.split_episodes(task)["train"], preset)
 norm = train.norm_stats(demos)
 torch.manual_seed(0)
 st = train.stage(preset, "act")

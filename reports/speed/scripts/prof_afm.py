@@ -3,13 +3,13 @@ cost does not depend on the weights), then the one-time encodings of the trainin
 Usage: python prof_afm.py [ARM]."""
 import sys, os, dataclasses, tempfile, time
 sys.path.insert(0, os.getcwd())
-import torch, presets, speedups, train
+import torch, presets, protocol, speedups, train
 from torch.profiler import profile, ProfilerActivity, schedule
 arm, task = (sys.argv[1:] or ["ifm"])[0], "put_shelf"
 speedups.keep_freed_memory()                                   # as train.py's main
 preset = dataclasses.replace(presets.PRESETS["cpu"], ckpt_every=10000)
 root = tempfile.TemporaryDirectory()                        # its checkpoints are ~1 GB: removed at exit
-runs, episodes = root.name, presets.split_episodes(task)["train"]
+runs, episodes = root.name, protocol.split_episodes(task)["train"]
 train.train("act", task, preset, "data", runs, steps=1, episodes=episodes, log=lambda *_: None)
 prof = profile(activities=[ProfilerActivity.CPU], schedule=schedule(wait=10, warmup=2, active=20, repeat=1))
 step = train.optimizer_step

@@ -131,6 +131,7 @@ class Tally:
     horizons: dict[str, int] = field(default_factory=dict)      # task -> policy-call limit of its rollouts
     mapping: dict[str, dict[int, int]] = field(default_factory=dict)  # task -> episode -> reset seed
     checkpoints: set[str] = field(default_factory=set)
+    file_checkpoints: dict[tuple[str, str], tuple[str, ...]] = field(default_factory=dict)  # -> the file's digests
     placements: dict[tuple[str, str], dict[int, dict]] = field(default_factory=dict)  # -> episode -> outcome
                                                                   # (positive controls: goal, placed)
     sources: dict[str, dict] = field(default_factory=dict)      # a consolidated folder: task -> its draw
@@ -204,7 +205,7 @@ def tally_sources(results_dir: str, sources: dict[str, dict]) -> Tally:
     out = Tally(sources=sources)
     for task, source in sources.items():
         part = tally(source["folder"], [task])
-        for name in ("counts", "outcomes", "predicates", "horizons", "mapping", "placements"):
+        for name in ("counts", "outcomes", "predicates", "horizons", "mapping", "placements", "file_checkpoints"):
             getattr(out, name).update(getattr(part, name))
         out.files += part.files
         out.checkpoints |= part.checkpoints
@@ -247,6 +248,7 @@ def tally(results_dir: str, tasks: Sequence[str] = tuple(TASK_NAMES)) -> Tally:
                                      f"calls, other {task} results with {horizon}; rerun it with the same --max-calls")
                 out.checkpoints.add(str(record["checkpoint"]))
             out.outcomes[task, condition] = {e: bool(r["success"]) for e, r in records.items()}
+            out.file_checkpoints[task, condition] = tuple(sorted({str(r["checkpoint"]) for r in records.values()}))
             if all(r.get("outcome") for r in records.values()):
                 out.placements[task, condition] = {e: r["outcome"] for e, r in records.items()}
             out.counts[task, condition] = (sum(out.outcomes[task, condition].values()), len(records))
@@ -396,7 +398,7 @@ EXTRA_PAIRS = (tuple((c, split_condition(c)[0]) for c in PROVIDER_CONDITIONS + T
 
 def pairs_table(t: Tally, results_dir: str, pairs=PAIRS + EXTRA_PAIRS) -> Table:
     """Paired differences over shared episodes, per task and pooled over tasks, with exact McNemar p."""
-    rows = []
+    rows, retrained = [], False
     for a, b in pairs:
         per_task = [paired(t.outcomes[task, a], t.outcomes[task, b])
                     if (task, a) in t.outcomes and (task, b) in t.outcomes else None for task in t.tasks]
@@ -404,11 +406,19 @@ def pairs_table(t: Tally, results_dir: str, pairs=PAIRS + EXTRA_PAIRS) -> Table:
         if not present and (a, b) not in PAIRS:
             continue                                   # EXTRA_PAIRS appear once they have rollouts
         pooled = sum(present[1:], present[0]) if present else None
+        # a condition against its own base (a provider, touch-blind) means one checkpoint: flag two files' digests
+        marks = [" †" if d is not None and split_condition(a)[0] == b
+                 and t.file_checkpoints.get((task, a)) != t.file_checkpoints.get((task, b)) else ""
+                 for task, d in zip(t.tasks, per_task)]
+        retrained = retrained or any(marks)
         rows.append((f"{condition_label(a)} vs {condition_label(b)}",
-                     [(paired_text(d), "") for d in (*per_task, pooled)]))
+                     [(paired_text(d) + m, "") for d, m in zip((*per_task, pooled), (*marks, ""))]))
     caption = ("Paired differences, A minus B, in points of success rate over the episodes both ran (same reset "
                "seeds); in brackets the episodes only A : only B succeeded and the exact two-sided McNemar p. "
-               "Pooled: discordant episodes summed over tasks. Measured by this project in pybullet.")
+               "Pooled: discordant episodes summed over tasks. Measured by this project in pybullet."
+               + (" † A's and B's records name different checkpoint files (B's retrained or saved under other "
+                  "code): one policy only if the two hold the same weights, which these records do not show."
+                  if retrained else ""))
     return Table(["A vs B", *(TITLES[task] for task in t.tasks), "Pooled"], rows, [], caption,
                  t.footer(results_dir))
 

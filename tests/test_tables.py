@@ -15,12 +15,12 @@ from report import (RolloutResult, TableConfig, append_result, cell_text, percen
 
 
 def write_results(root, task: str, condition: str, successes: list[bool], first_episode=50, predicate="v1",
-                  seed_offset=1000, horizon=250, as_condition=None) -> str:
+                  seed_offset=1000, horizon=250, as_condition=None, checkpoint=None) -> str:
     path = results_path(str(root), task, condition)
     for i, ok in enumerate(successes):
         e = first_episode + i
         append_result(path, RolloutResult(episode=e, seed=seed_offset + e, success=ok, steps=120, seconds=3.5,
-                                          checkpoint=f"sha-{task}-{condition}", predicate_version=predicate,
+                                          checkpoint=checkpoint or f"sha-{task}-{condition}", predicate_version=predicate,
                                           condition=as_condition or condition, mapping="m" * 12, horizon=horizon))
     return path
 
@@ -295,6 +295,29 @@ def test_pairs_table_per_task_and_pooled(tmp_path):
     assert [c for c, _ in cells] == ["+50.0 pts (2:0, p 0.5)", "-25.0 pts (1:2, p 1)", "+12.5 pts (3:2, p 1)"]
     assert all(c == report.MISSING for c, _ in table.rows[2][1])     # Oracle vs UniVTAC-ACT*: no baseline here
     assert report.paired({50: True, 51: False}, {51: True, 52: True}) == report.Paired(1, 0, 1)   # shared episodes only
+
+
+def test_a_pair_of_one_condition_across_two_checkpoint_files_is_flagged(tmp_path):
+    """Touch-blind against with touch means one policy: records of two checkpoint files get a dagger."""
+    write_results(tmp_path, "put_shelf", "act", [True, False], checkpoint="aaa")
+    write_results(tmp_path, "put_shelf", "act@touch-blind", [True, True], checkpoint="aaa")
+    write_results(tmp_path, "lift_can", "act", [True, False], checkpoint="bbb")
+    write_results(tmp_path, "lift_can", "act@touch-blind", [True, True], checkpoint="ccc")
+    table = report.pairs_table(tally(str(tmp_path)), str(tmp_path))
+    cells = dict(table.rows)["UniVTAC-ACT* (touch-blind) vs UniVTAC-ACT*"]
+    assert [c for c, _ in cells] == ["+50.0 pts (1:0, p 1)", "+50.0 pts (1:0, p 1) †", "+50.0 pts (2:0, p 0.5)"]
+    assert "† A's and B's records name different checkpoint files" in table.caption
+    assert "†" not in report.pairs_table(tally(str(tmp_path), ["put_shelf"]), str(tmp_path)).caption
+
+
+def test_every_committed_table_rebuilds_identically_from_its_records(monkeypatch):
+    """reports/: each folder's tables and figures equal a rebuild from its JSONL records, byte for byte (the
+    footers name the folder as the README's commands do, relative to the repository root)."""
+    from tools import check_tables
+    monkeypatch.chdir(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+    folders = check_tables.table_folders("reports")
+    assert len(folders) > 40
+    assert {f: check_tables.stale_files(f) for f in folders} == {f: [] for f in folders}
 
 
 def test_consolidated_folder_takes_each_task_row_from_its_own_draw(tmp_path):

@@ -1,6 +1,7 @@
 """Does every committed table rebuild identically from its records?
 
-    python -m tools.check_tables [FOLDER ...]        # default: every folder under reports/ with a table1.md
+    python -m tools.check_tables [FOLDER ...]        # from the repository root; default: every folder
+                                                     # under reports/ with a table1.md
 
 For each folder it regenerates, in memory, what `python evaluate.py --tables-only --results FOLDER` would
 write (`report.table_outputs`) and compares it byte for byte with the committed files. A table that differs

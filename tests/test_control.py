@@ -313,7 +313,7 @@ def write(root, task, condition, successes, outcome=None):
     path = results_path(str(root), task, condition)
     for i, ok in enumerate(successes):
         append_result(path, RolloutResult(episode=50 + i, seed=1050 + i, success=ok, steps=9, seconds=1.0,
-                                          checkpoint=f"c-{condition}", predicate_version="2", condition=condition,
+                                          checkpoint=f"c-{condition.partition('@')[0]}", predicate_version="2", condition=condition,
                                           mapping="m" * 12, horizon=150, outcome=outcome(i) if outcome else None))
 
 

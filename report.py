@@ -134,6 +134,8 @@ class Tally:
     file_checkpoints: dict[tuple[str, str], tuple[str, ...]] = field(default_factory=dict)  # -> the file's digests
     placements: dict[tuple[str, str], dict[int, dict]] = field(default_factory=dict)  # -> episode -> outcome
                                                                   # (positive controls: goal, placed)
+    donors: dict[tuple[str, str], dict[int, int]] = field(default_factory=dict)  # -> episode -> camera demo,
+                                                                  # where another episode's (visual-mismatch)
     sources: dict[str, dict] = field(default_factory=dict)      # a consolidated folder: task -> its draw
 
     @property
@@ -205,7 +207,8 @@ def tally_sources(results_dir: str, sources: dict[str, dict]) -> Tally:
     out = Tally(sources=sources)
     for task, source in sources.items():
         part = tally(source["folder"], [task])
-        for name in ("counts", "outcomes", "predicates", "horizons", "mapping", "placements", "file_checkpoints"):
+        for name in ("counts", "outcomes", "predicates", "horizons", "mapping", "placements", "file_checkpoints",
+                     "donors"):
             getattr(out, name).update(getattr(part, name))
         out.files += part.files
         out.checkpoints |= part.checkpoints
@@ -251,6 +254,9 @@ def tally(results_dir: str, tasks: Sequence[str] = tuple(TASK_NAMES)) -> Tally:
             out.file_checkpoints[task, condition] = tuple(sorted({str(r["checkpoint"]) for r in records.values()}))
             if all(r.get("outcome") for r in records.values()):
                 out.placements[task, condition] = {e: r["outcome"] for e, r in records.items()}
+            donors = {e: (r.get("future") or {}).get("camera_demo", e) for e, r in records.items()}
+            if any(d != e for e, d in donors.items()):
+                out.donors[task, condition] = donors
             out.counts[task, condition] = (sum(out.outcomes[task, condition].values()), len(records))
             out.files.append(path)
     if not out.counts:
@@ -549,31 +555,49 @@ def seed_tables(results_dir: str, tasks: Sequence[str]) -> tuple[Table, Table]:
     return counts, pairs
 
 
+def placement_row(label: str, outcomes: dict[int, dict], donor_goals: dict[int, int] | None) -> tuple:
+    """One row of the placement table; donor_goals (episode -> its future's goal) adds the donor's column."""
+    n = len(outcomes)
+    goal = sum(o["placed"] == o["goal"] for o in outcomes.values())
+    other = sum(o["placed"] is not None and o["placed"] != o["goal"] for o in outcomes.values())
+    chosen = [o["placed"] for o in outcomes.values() if o["placed"] is not None]
+    favourite = max(set(chosen), key=chosen.count) if chosen else None
+    share = f"{chosen.count(favourite)}/{len(chosen)} in compartment {favourite}" if chosen else MISSING
+    donors = (f"{sum(o['placed'] == donor_goals[e] for e, o in outcomes.items())}/{n}" if donor_goals is not None
+              else MISSING)
+    return label, [(f"{goal}/{n}", ""), (f"{other}/{n}", ""), (f"{n - goal - other}/{n}", ""), (share, ""),
+                   (donors, "")]
+
+
 def placement_table(t: Tally, results_dir: str) -> Table:
     """A positive control's rollouts by where the object ended: in the goal compartment (a success's place),
     in another compartment, or in none; and the goals' share. A policy that ignores the future can place well
-    but hit the goal only as often as its one favourite compartment is the goal."""
+    but hit the goal only as often as its one favourite compartment is the goal. A future from another
+    episode's demo is split by whether that episode's goal is this one's: only a different goal can tell
+    reading the future (placed in the donor's compartment) from ignoring it."""
+    goals: dict[str, dict[int, int]] = {}
+    for (task, _), outcomes in t.placements.items():
+        goals.setdefault(task, {}).update({e: o["goal"] for e, o in outcomes.items()})
     rows = []
     for (task, condition), outcomes in t.placements.items():
-        n = len(outcomes)
-        goal = sum(o["placed"] == o["goal"] for o in outcomes.values())
-        other = sum(o["placed"] is not None and o["placed"] != o["goal"] for o in outcomes.values())
-        chosen = [o["placed"] for o in outcomes.values() if o["placed"] is not None]
-        favourite = max(set(chosen), key=chosen.count) if chosen else None
-        share = f"{chosen.count(favourite)}/{len(chosen)} in compartment {favourite}" if chosen else MISSING
-        rows.append((f"{TITLES[task]}: {condition_label(condition)}",
-                     [(f"{goal}/{n}", ""), (f"{other}/{n}", ""), (f"{n - goal - other}/{n}", ""), (share, "")]))
-    goals = {}
-    for (task, _), outcomes in t.placements.items():
-        goals.setdefault(task, {e: o["goal"] for e, o in outcomes.items()})
+        label = f"{TITLES[task]}: {condition_label(condition)}"
+        rows.append(placement_row(label, outcomes, None))
+        donors = t.donors.get((task, condition), {})
+        known = any(d in goals[task] for e, d in donors.items() if d != e)   # retrieval's donors: training demos
+        for same, name in ((True, "same"), (False, "another")) if known else ():
+            part = {e: o for e, o in outcomes.items()            # a donor never rolled out here has no known goal
+                    if donors[e] in goals[task] and (goals[task][donors[e]] == o["goal"]) == same}
+            rows.append(placement_row(f"{label}, donor of {name} goal", part,
+                                      {e: goals[task][donors[e]] for e in part}))
     spread = "; ".join(f"{TITLES[task]} goals " + ", ".join(f"{k}: {list(g.values()).count(k)}"
                                                              for k in sorted(set(g.values())))
                        for task, g in goals.items())
     caption = ("Where each rollout left the object (the task's placement clauses, at the rollout's end): in the goal "
-               "compartment, in another one, in none; and the most used compartment among the placed. " + spread
-               + ". Measured by this project in pybullet.")
-    return Table(["Task: condition", "In the goal", "In another", "In none", "Most used"], rows, [], caption,
-                 t.footer(results_dir))
+               "compartment, in another one, in none; the most used compartment among the placed; and, for a future "
+               "from another episode's demo, in that episode's goal compartment, split by whether its goal is this "
+               "episode's. " + spread + ". Measured by this project in pybullet.")
+    return Table(["Task: condition", "In the goal", "In another", "In none", "Most used", "In the donor's"], rows,
+                 [], caption, t.footer(results_dir))
 
 
 def to_markdown(table: Table) -> str:

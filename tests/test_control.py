@@ -309,12 +309,13 @@ def test_content_share_is_logged_and_leaves_the_forward_unchanged():
 # The paper's third comparison and the beyond-the-paper rows in `pairs`; seeds; placements
 # ---------------------------------------------------------------------------
 
-def write(root, task, condition, successes, outcome=None):
+def write(root, task, condition, successes, outcome=None, future=None):
     path = results_path(str(root), task, condition)
     for i, ok in enumerate(successes):
         append_result(path, RolloutResult(episode=50 + i, seed=1050 + i, success=ok, steps=9, seconds=1.0,
                                           checkpoint=f"c-{condition.partition('@')[0]}", predicate_version="2", condition=condition,
-                                          mapping="m" * 12, horizon=150, outcome=outcome(i) if outcome else None))
+                                          mapping="m" * 12, horizon=150, outcome=outcome(i) if outcome else None,
+                                          future=future(i) if future else None))
 
 
 def test_pairs_table_has_oracle_and_ifm_against_zero_train_and_touch_rows(tmp_path):
@@ -358,7 +359,25 @@ def test_placement_table_counts_goal_other_and_none(tmp_path):
     places = [0, 0, None, 1]                                            # goals 0, 1, 0, 1
     write(tmp_path, CONTROL, "act", [True, False, False, True], outcome=lambda i: {"goal": i % 2, "placed": places[i]})
     table = report.placement_table(tally(str(tmp_path), [CONTROL]), str(tmp_path))
-    assert [c for c, _ in table.rows[0][1]] == ["2/4", "1/4", "1/4", "2/3 in compartment 0"]
+    assert [c for c, _ in table.rows[0][1]] == ["2/4", "1/4", "1/4", "2/3 in compartment 0", "–"]
+
+
+def test_placement_table_splits_a_mismatched_future_by_its_donors_goal(tmp_path):
+    """visual-mismatch: each episode reads the next one's demo; goals 0, 0, 1, 1 make donors of the same goal
+    (50, 52) and of another (51, 53). A policy that follows the donor's demo hits the goal only with the former."""
+    goals = [0, 0, 1, 1]
+    donor = [51, 52, 53, 50]
+    write(tmp_path, CONTROL, "oracle", [True] * 4, outcome=lambda i: {"goal": goals[i], "placed": goals[i]})
+    write(tmp_path, CONTROL, "oracle@visual-mismatch", [True, False, True, False],
+          outcome=lambda i: {"goal": goals[i], "placed": goals[donor[i] - 50]},
+          future=lambda i: {"provider": "visual-mismatch", "camera_demo": donor[i], "tactile_demo": 50 + i,
+                            "tactile_shift": 0})
+    rows = dict(report.placement_table(tally(str(tmp_path), [CONTROL]), str(tmp_path)).rows)
+    label = f"{report.TITLES[CONTROL]}: AFM (visual-mismatch)"
+    assert [c for c, _ in rows[label + ", donor of same goal"]] == ["2/2", "0/2", "0/2", "1/2 in compartment 0", "2/2"]
+    assert [c for c, _ in rows[label + ", donor of another goal"]] == ["0/2", "2/2", "0/2", "1/2 in compartment 0",
+                                                                        "2/2"]
+    assert f"{report.TITLES[CONTROL]}: AFM Oracle, donor of same goal" not in rows     # its own demo: no split
 
 
 def test_gate_init_is_a_named_field_and_the_paper_default_hides_every_slot():

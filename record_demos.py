@@ -45,6 +45,28 @@ def variant_scene(episode: int) -> tuple[int, int]:
     return scene, goal
 
 
+def goal_variants(task: str, episodes) -> list[int]:
+    """afm_every_goal: each of a control's scenes `episodes` with every goal (episode_reset)."""
+    if task not in CONTROLS:
+        raise ValueError(f"--set afm_every_goal=true: --task {task} has one goal per scene; only a positive "
+                         f"control ({', '.join(CONTROLS)}) has goals to vary")
+    goals = range(CONTROLS[task].n_compartments)
+    return [goal_variant(int(e), g) for g in goals for e in episodes]
+
+
+def variants_digest(data_dir: str, task: str, scenes: list[int], variants: list[int]) -> str:
+    """afm_every_goal: the `demos_digest` of the scenes the baseline trained on, once every goal variant is
+    checked to be its scene (a variant recorded on a retry starts from another seed: another scene)."""
+    manifest = storage.load_manifest(data_dir, task)
+    rows = manifest["episodes"]
+    moved = [v for v in variants if rows[str(v)]["seed"] != rows[str(variant_scene(v)[0])]["seed"]]
+    if moved:
+        raise ValueError(f"{storage.manifest_path(data_dir, task)}: goal variant(s) {moved} were recorded from "
+                         "another seed than their scene (an expert retry); delete them and record again, or "
+                         "leave afm_every_goal off")
+    return storage.demos_digest(manifest, scenes)
+
+
 def episode_reset(task: str, episode: int, attempt: int) -> tuple[int, int | None]:
     """(reset seed, forced goal) of an episode's attempt.
 
@@ -177,9 +199,22 @@ def recorder_lock(out_dir: str, task: str):
 
 
 def record(task: str, episodes: list[int], out_dir: str, sim: SimConfig, workers: int = 2) -> dict:
+
     """Record (or resume) demos of one task with a process pool; shows the running expert success rate."""
     with recorder_lock(out_dir, task):
         return _record(task, episodes, out_dir, sim, workers)
+
+
+def ensure(task: str, episodes, out_dir: str, sim: SimConfig, workers: int, log=print) -> None:
+    """Record whichever of `episodes` have no verified demo yet (the recorder skips finished ones)."""
+    try:
+        have = storage.verified_episodes(storage.load_manifest(out_dir, task))
+    except FileNotFoundError:
+        have = set()
+    missing = sorted(set(episodes) - have)
+    if missing:
+        log(f"{len(missing)} demos of {task} are missing in {out_dir}: recording them with the scripted expert")
+        record(task, missing, out_dir, sim, workers=workers)
 
 
 def _record(task: str, episodes: list[int], out_dir: str, sim: SimConfig, workers: int) -> dict:

@@ -208,6 +208,35 @@ def read_arrays(path: str) -> dict[str, np.ndarray]:
 
 # ----------------------------------------------------------------------------- runs and checkpoints
 
+SOURCE_FILES = ("storage.py", "sim_env.py", "sim_tasks.py", "record_demos.py", "tactile.py", "oracle.py", "afm.py", "act.py",
+                "presets.py", "protocol.py", "train.py")
+
+
+def code_version() -> str:
+    """sha256 (12 hex) of the source files that define data, model and protocol."""
+    here = os.path.dirname(os.path.abspath(__file__))
+    digest = hashlib.sha256()
+    for name in SOURCE_FILES:
+        with open(os.path.join(here, name), "rb") as f:
+            digest.update(f.read())
+    return digest.hexdigest()[:12]
+
+
+def append_jsonl(path: str, record: dict) -> None:
+    """A training log line (log.jsonl): one JSON object per diagnostic step."""
+    with open(path, "a") as f:
+        f.write(json.dumps(record) + "\n")
+
+
+def trim_log(path: str, step: int) -> None:
+    """On resume, drop log lines past the checkpoint (written by the interrupted run after it)."""
+    if not os.path.isfile(path):
+        return
+    with open(path) as f:
+        lines = [ln for ln in f if ln.strip().endswith("}") and json.loads(ln)["step"] <= step]
+    atomic_write_bytes(path, "".join(lines).encode())
+
+
 def run_dir(runs: str, preset: str, task: str, arm: str, seed: int = 0) -> str:
     """RUNS/<preset>/<task>/<arm>, or <arm>-seed<k> for a stage seed k other than 0."""
     return os.path.join(runs, preset, task, arm if seed == 0 else f"{arm}-seed{seed}")

@@ -23,8 +23,6 @@ import argparse
 import contextlib
 import functools
 import dataclasses
-import hashlib
-import json
 import math
 import os
 import sys
@@ -65,28 +63,6 @@ class Demo:
     @property
     def T(self) -> int:
         return len(self.qpos)
-
-
-def goal_variants(task: str, episodes) -> list[int]:
-    """afm_every_goal: each of a control's scenes `episodes` with every goal (record_demos.episode_reset)."""
-    if task not in sim_tasks.CONTROLS:
-        raise ValueError(f"--set afm_every_goal=true: --task {task} has one goal per scene; only a positive "
-                         f"control ({', '.join(sim_tasks.CONTROLS)}) has goals to vary")
-    goals = range(sim_tasks.CONTROLS[task].n_compartments)
-    return [record_demos.goal_variant(int(e), g) for g in goals for e in episodes]
-
-
-def variants_digest(data_dir: str, task: str, scenes: list[int], variants: list[int]) -> str:
-    """afm_every_goal: the `demos_digest` of the scenes the baseline trained on, once every goal variant is
-    checked to be its scene (a variant recorded on a retry starts from another seed: another scene)."""
-    manifest = storage.load_manifest(data_dir, task)
-    rows = manifest["episodes"]
-    moved = [v for v in variants if rows[str(v)]["seed"] != rows[str(record_demos.variant_scene(v)[0])]["seed"]]
-    if moved:
-        raise ValueError(f"{storage.manifest_path(data_dir, task)}: goal variant(s) {moved} were recorded from "
-                         "another seed than their scene (an expert retry); delete them and record again, or "
-                         "leave afm_every_goal off")
-    return storage.demos_digest(manifest, scenes)
 
 
 def load_demos(data_dir: str, task: str, episodes, preset: presets.Preset) -> tuple[list[Demo], str]:
@@ -319,20 +295,6 @@ def build_optimizer(model: act.ACTPolicy, st: Stage):
 
 # ----------------------------------------------------------------------------- checkpoints
 
-SOURCE_FILES = ("storage.py", "sim_env.py", "sim_tasks.py", "record_demos.py", "tactile.py", "oracle.py", "afm.py", "act.py",
-                "presets.py", "protocol.py", "train.py")
-
-
-def code_version() -> str:
-    """sha256 (12 hex) of the source files that define data, model and protocol."""
-    here = os.path.dirname(os.path.abspath(__file__))
-    digest = hashlib.sha256()
-    for name in SOURCE_FILES:
-        with open(os.path.join(here, name), "rb") as f:
-            digest.update(f.read())
-    return digest.hexdigest()[:12]
-
-
 def baseline_path(runs: str, preset: presets.Preset, task: str) -> str:
     """The baseline checkpoint every AFM-family run of `preset` starts from, whatever its own seed: the
     seed-0 baseline of `baseline_preset` (default: of `preset` itself)."""
@@ -349,7 +311,7 @@ def checkpoint_meta(arm: str, task: str, preset: presets.Preset, step: int, mode
             "afm_config": dataclasses.asdict(model.afm_cfg) if model.afm_cfg else None,
             "step": step, "norm": {k: v.tolist() for k, v in norm.items()},
             "data": {"demos_sha256": demos_sha, "train_episodes": [int(e) for e in episodes]},
-            "baseline_sha256": baseline_sha, "seed": seed, "code_version": code_version(),
+            "baseline_sha256": baseline_sha, "seed": seed, "code_version": storage.code_version(),
             "weights_sha256": {path: storage.file_sha256(path) for path in (model.cfg.camera_weights,
                                                                            model.cfg.tactile_weights)
                                if path and arm == "act"}}
@@ -483,12 +445,12 @@ def train(arm: str, task: str, preset: presets.Preset, data_dir: str, runs: str,
     run = run_paths(runs, preset, task, st, seed)
     os.makedirs(run.out_dir, exist_ok=True)
     scenes = [int(e) for e in (protocol.split_episodes(task)["train"] if episodes is None else episodes)]
-    episodes = goal_variants(task, scenes) if preset.afm_every_goal and st.from_baseline else scenes
+    episodes = record_demos.goal_variants(task, scenes) if preset.afm_every_goal and st.from_baseline else scenes
     if resume and already_trained(run, st, task, preset, episodes):
         log(f"[{arm} {task}] {run.final} is already trained to step {st.steps}: nothing to resume")
         return run.final
     demos, demos_sha = load_demos(data_dir, task, episodes, preset)
-    baseline_demos = demos_sha if episodes == scenes else variants_digest(data_dir, task, scenes, episodes)
+    baseline_demos = demos_sha if episodes == scenes else record_demos.variants_digest(data_dir, task, scenes, episodes)
     torch.manual_seed(seed)
     model, norm = build_policy(st, task, preset, run, baseline_demos, norm_stats(demos))
     dd = init_dist() if not dist.is_initialized() else Dist(dist.get_rank(), dist.get_world_size())
@@ -554,7 +516,7 @@ def fit(st: Stage, preset: presets.Preset, model: act.ACTPolicy, optimizer, sche
             model, find_unused_parameters=st.from_baseline and not st.reads_future)
     feed = prepare_feed(st, model, demos, dd)
     if dd.main:
-        trim_log(run.log, start)
+        storage.trim_log(run.log, start)
     model.train()
     t0 = time.time()
     for step in range(start, st.steps):
@@ -580,7 +542,7 @@ def fit(st: Stage, preset: presets.Preset, model: act.ACTPolicy, optimizer, sche
             record = {"step": done, "loss": total, "grad_norm": grad_norm,
                       "lr": lrs,
                       "sec_per_step": (time.time() - t0) / (done - start), **model.diagnostics(out)}
-            append_jsonl(run.log, record)
+            storage.append_jsonl(run.log, record)
             log(f"[{st.arm} {task}] step {done}/{st.steps} loss {total:.4f} grad {grad_norm:.3f} "
                 f"{record['sec_per_step']:.2f}s/step")
         # checkpoint: model, optimizer and schedule, so --resume continues this run exactly
@@ -610,35 +572,7 @@ def optimizer_step(optimizer, scheduler, clip: float | None, measure: bool = Tru
     return grad_norm
 
 
-def append_jsonl(path: str, record: dict) -> None:
-    with open(path, "a") as f:
-        f.write(json.dumps(record) + "\n")
-
-
-def trim_log(path: str, step: int) -> None:
-    """On resume, drop log lines past the checkpoint (written by the interrupted run after it)."""
-    if not os.path.isfile(path):
-        return
-    with open(path) as f:
-        lines = [ln for ln in f if ln.strip().endswith("}") and json.loads(ln)["step"] <= step]
-    storage.atomic_write_bytes(path, "".join(lines).encode())
-
-
 # ----------------------------------------------------------------------------- the command
-
-
-
-def ensure_demos(task: str, preset: presets.Preset, data_dir: str, episodes, workers: int, log=print) -> None:
-    """Record whichever of `episodes` have no verified demo yet (the recorder skips finished ones)."""
-    try:
-        have = storage.verified_episodes(storage.load_manifest(data_dir, task))
-    except FileNotFoundError:
-        have = set()
-    missing = sorted(set(episodes) - have)
-    if missing:
-        log(f"{len(missing)} demos of {task} are missing in {data_dir}: recording them with the scripted expert")
-        record_demos.record(task, missing, data_dir, presets.sim_config(preset), workers=workers)
-
 
 def parse_args(argv=None) -> argparse.Namespace:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
@@ -674,9 +608,9 @@ def run_task(args: argparse.Namespace, preset: presets.Preset, task: str, arms: 
         episodes = splits["train"]
         needed = sorted(set(episodes) | set(splits["dev"]) | set(splits["eval"]))
     if preset.afm_every_goal:
-        needed = sorted(set(needed) | set(goal_variants(task, episodes)))
+        needed = sorted(set(needed) | set(record_demos.goal_variants(task, episodes)))
     if not torchrun:
-        ensure_demos(task, preset, args.data, needed, args.workers)
+        record_demos.ensure(task, needed, args.data, presets.sim_config(preset), args.workers)
     base = baseline_path(args.runs, preset, task)
     if preset.baseline_preset:
         arms = tuple(a for a in arms if a != "act")

@@ -206,7 +206,7 @@ def test_afm_every_goal_trains_the_afm_stage_on_every_goal_of_the_baselines_scen
     every = presets.override(presets.PRESETS["smoke"], ["afm_every_goal=true"])
     data, runs = str(tmp_path / "data"), str(tmp_path / "runs")
     variants = [record_demos.GOAL_VARIANTS + 100 * g for g in range(3)]
-    assert train.goal_variants(CONTROL, [0]) == variants
+    assert record_demos.goal_variants(CONTROL, [0]) == variants
     record_demos.record(CONTROL, [0, *variants], data, presets.sim_config(every), workers=1)
     base = train.train("act", CONTROL, every, data, runs, steps=1, episodes=[0], log=lambda *_: None)
     assert storage.load_checkpoint(base)["data"]["train_episodes"] == [0]            # the baseline: the scene's own goal
@@ -222,11 +222,11 @@ def test_afm_every_goal_trains_the_afm_stage_on_every_goal_of_the_baselines_scen
     assert not train.already_trained(train.run_paths(runs, plain, CONTROL, train.stage(plain, "ifm", 1)),
                                      train.stage(plain, "ifm", 1), CONTROL, plain, [0])
     with pytest.raises(ValueError, match="only a positive control"):
-        train.goal_variants("put_shelf", [0])
+        record_demos.goal_variants("put_shelf", [0])
     manifest["episodes"][str(variants[1])]["seed"] = record_demos.episode_seed(0, 1)   # as if recorded on a retry
     storage.write_manifest(data, manifest)
     with pytest.raises(ValueError, match=r"variant\(s\) \[1100\] were recorded from another seed"):
-        train.variants_digest(data, CONTROL, [0], variants)
+        record_demos.variants_digest(data, CONTROL, [0], variants)
 
 
 # ---------------------------------------------------------------------------
@@ -239,7 +239,7 @@ def test_afm_stage_seed_changes_its_samples_and_noise_never_the_baseline(tmp_pat
     record_demos.record("put_shelf", [0, 1], data, presets.sim_config(smoke), workers=1)
     base = train.train("act", "put_shelf", smoke, data, runs, steps=1, episodes=[0, 1], log=lambda *_: None)
     before = storage.file_sha256(base)
-    paths = {seed: train.train("ifm", "put_shelf", smoke, data, runs, seed=seed, episodes=[0, 1],
+    paths = {seed: train.train("ifm", "put_shelf", smoke, data, runs, seed=seed, steps=2, episodes=[0, 1],
                                log=lambda *_: None) for seed in (0, 1)}
     assert paths[0].endswith(os.path.join("ifm", "final.pt")) and paths[1].endswith(os.path.join("ifm-seed1", "final.pt"))
     assert storage.file_sha256(base) == before

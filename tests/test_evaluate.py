@@ -336,7 +336,7 @@ def test_every_provider_runs_end_to_end_and_records_what_it_gave(bench, tmp_path
     record_demos.record(TASK, [51], mine, SIM, workers=1)                # the donor of episode 50 (derangement of 50-99)
     conditions = ev.with_providers(["act", "ifm", "oracle"], ",".join(protocol.PROVIDERS))
     assert conditions[:3] == ["act", "ifm", "ifm@visual-mismatch"] and len(conditions) == 11
-    cfg = EvalConfig(preset="smoke", data=mine, runs=runs, results=str(tmp_path / "results"), workers=1,
+    cfg = EvalConfig(preset="smoke", data=mine, runs=runs, results=str(tmp_path / "results"), workers=2,
                      max_calls=MAX_CALLS)
     ran = {r.condition: r for r in ev.evaluate([TASK], conditions, EVAL, cfg, log=lambda *_: None)}
     assert set(ran) == set(conditions) and ran["act"].future is None

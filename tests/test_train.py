@@ -45,7 +45,7 @@ def test_baseline_checkpoint_carries_its_provenance(trained):
     ckpt = storage.load_checkpoint(base, "act", TASK, "smoke")
     assert ckpt["step"] == SMOKE.act_steps
     assert ckpt["data"]["train_episodes"] == EPISODES and len(ckpt["data"]["demos_sha256"]) == 64
-    assert ckpt["code_version"] == train.code_version()
+    assert ckpt["code_version"] == storage.code_version()
     assert ckpt["act_config"]["hidden_dim"] == SMOKE.act.hidden_dim and ckpt["preset_config"]["name"] == "smoke"
     # normalisation comes from the training split only: recompute it from the files
     demos, _ = train.load_demos(data, TASK, EPISODES, SMOKE)
@@ -280,8 +280,7 @@ def test_two_process_ddp_matches_one_process(trained, tmp_path):
         os.link(base, tmp_path / sub / "smoke" / TASK / "act" / "final.pt")
     common = ["--arm", "afm", "--task", TASK, "--preset", "smoke", "--data", data, "--episodes", "0-1"]
     env = dict(os.environ, OMP_NUM_THREADS="1")
-    subprocess.run([sys.executable, "train.py", *common, "--runs", str(tmp_path / "one")], cwd=ROOT, env=env,
-                   check=True, capture_output=True)
+    train.train("afm", TASK, SMOKE, data, str(tmp_path / "one"), episodes=EPISODES, log=lambda *_: None)  # 1 thread
     subprocess.run([sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_port",
                     "29517", "train.py", *common, "--runs", str(tmp_path / "two")], cwd=ROOT, env=env,
                    check=True, capture_output=True)
@@ -503,13 +502,14 @@ def test_keeping_freed_memory_changes_no_bit(trained, tmp_path):
 def test_bench_times_every_arm_on_the_real_loop(capsys):
     """tools.bench train at smoke size: one row per arm with positive s/step and samples/s = batch / s/step."""
     from tools import bench
-    rows = bench.bench_train(SMOKE, TASK, train.ARMS, steps=bench.BENCH_WARMUP + 1)
-    assert list(rows) == list(train.ARMS)
+    arms = ("act", "ifm")                          # a baseline row and an AFM-family row (the others: its loop)
+    rows = bench.bench_train(SMOKE, TASK, arms, steps=bench.BENCH_WARMUP + 1)
+    assert list(rows) == list(arms)
     for arm, r in rows.items():
         assert r["sec_per_step"] > 0 and r["batch"] == (SMOKE.act_batch if arm == "act" else SMOKE.effective_batch)
         assert r["samples_per_s"] == pytest.approx(r["batch"] / r["sec_per_step"])
     printed = capsys.readouterr().out.splitlines()
-    assert printed[1].split() == ["arm", "batch", "s/step", "samples/s"] and len(printed) == 2 + len(train.ARMS)
+    assert printed[1].split() == ["arm", "batch", "s/step", "samples/s"] and len(printed) == 2 + len(arms)
     assert printed[0].endswith(f"on {speedups.machine()}") and "cores, torch" in printed[0]   # names its machine
     with pytest.raises(ValueError, match="--steps"):
         bench.bench_train(SMOKE, TASK, ("act",), steps=bench.BENCH_WARMUP)

@@ -43,7 +43,7 @@ def bench(tmp_path_factory):
     root = tmp_path_factory.mktemp("eval")
     torch.set_num_threads(1)
     data, runs = str(root / "data"), str(root / "runs")
-    record_demos.record(TASK, TRAIN + EVAL, data, SIM, workers=1)
+    record_demos.record(TASK, TRAIN + EVAL, data, SIM, workers=2)
     for arm in train.ARMS:
         train.train(arm, TASK, SMOKE, data, runs, steps=1, episodes=TRAIN, log=lambda *_: None)
     return root, data, runs

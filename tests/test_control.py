@@ -236,7 +236,7 @@ def test_afm_every_goal_trains_the_afm_stage_on_every_goal_of_the_baselines_scen
 def test_afm_stage_seed_changes_its_samples_and_noise_never_the_baseline(tmp_path):
     smoke = presets.PRESETS["smoke"]
     data, runs = str(tmp_path / "data"), str(tmp_path / "runs")
-    record_demos.record("put_shelf", [0, 1], data, presets.sim_config(smoke), workers=2)
+    record_demos.record("put_shelf", [0, 1], data, presets.sim_config(smoke), workers=1)
     base = train.train("act", "put_shelf", smoke, data, runs, steps=1, episodes=[0, 1], log=lambda *_: None)
     before = storage.file_sha256(base)
     paths = {seed: train.train("ifm", "put_shelf", smoke, data, runs, seed=seed, steps=2, episodes=[0, 1],

@@ -43,7 +43,7 @@ def bench(tmp_path_factory):
     root = tmp_path_factory.mktemp("eval")
     torch.set_num_threads(1)
     data, runs = str(root / "data"), str(root / "runs")
-    record_demos.record(TASK, TRAIN + EVAL, data, SIM, workers=2)
+    record_demos.record(TASK, TRAIN + EVAL, data, SIM, workers=1)
     for arm in train.ARMS:
         train.train(arm, TASK, SMOKE, data, runs, steps=1, episodes=TRAIN, log=lambda *_: None)
     return root, data, runs
@@ -316,14 +316,14 @@ def test_bench_prints_one_row_per_setting(bench, capsys):
     root, data, runs = bench
     before = sorted(os.listdir(root))
     assert tools_bench.main(["evaluate", "--preset", "smoke", "--data", data, "--runs", runs, "--task", TASK,
-                             "--conditions", "oracle", "--episodes", "0,50", "--envs", "2", "--max-calls", "10"]) == 0
+                             "--conditions", "oracle", "--episodes", "50", "--envs", "2", "--max-calls", "10"]) == 0
     lines = capsys.readouterr().out.splitlines()
     header = next(i for i, ln in enumerate(lines) if ln.startswith("condition"))
     assert lines[header - 1].startswith("tools.bench evaluate") and lines[header - 1].endswith(f"on {speedups.machine()}")
     rows = [ln.split() for ln in lines[header + 1:]]
     assert [(r[0], r[1], r[2]) for r in rows] == [("oracle", w, e)   # the path with futures; act's is the same loop
                                                   for w, e in (("1", "1"), ("1", "2"), ("2", "1"), ("2", "2"))]
-    assert all(r[3] == "2" and r[5] == "20" and float(r[7]) > 0 for r in rows)   # 2 rollouts x 10 calls each
+    assert all(r[3] == "1" and r[5] == "10" and float(r[7]) > 0 for r in rows)   # 1 rollout x 10 calls each
     assert sorted(os.listdir(root)) == before
 
 

@@ -1,4 +1,4 @@
-"""The baseline's convolution-weight layouts compared. Usage: python layouts.py LAYOUT [STEPS]: train.py --bench's Lift Can
+"""The baseline's convolution-weight layouts compared. Usage: python layouts.py LAYOUT [STEPS]: tools.bench train's Lift Can
 baseline row (steps 4-STEPS timed, default 20) with LAYOUT = per_layer (train.py's: channels-last except where a conv's
 input is 1x1, train.conv_weights_in_run_layout), contiguous (train.py before it) or channels_last (every conv weight).
 same_steps.py and prof.py take the same names."""
@@ -8,6 +8,7 @@ import torch
 import presets
 import speedups
 import train
+from tools import bench
 
 LAYOUTS = ("per_layer", "contiguous", "channels_last")
 
@@ -35,4 +36,4 @@ def apply(layout: str) -> None:
 if __name__ == "__main__":
     apply(sys.argv[1])
     speedups.keep_freed_memory()                  # as train.py's main
-    train.bench(presets.PRESETS["cpu"], "lift_can", ("act",), int(sys.argv[2]) if sys.argv[2:] else 20)
+    bench.bench_train(presets.PRESETS["cpu"], "lift_can", ("act",), int(sys.argv[2]) if sys.argv[2:] else 20)

@@ -130,13 +130,16 @@ class Tally:
     predicates: dict[str, str] = field(default_factory=dict)    # task -> predicate version
     horizons: dict[str, int] = field(default_factory=dict)      # task -> policy-call limit of its rollouts
     mapping: dict[str, dict[int, int]] = field(default_factory=dict)  # task -> episode -> reset seed
-    checkpoints: set[str] = field(default_factory=set)
     file_checkpoints: dict[tuple[str, str], tuple[str, ...]] = field(default_factory=dict)  # -> the file's digests
     placements: dict[tuple[str, str], dict[int, dict]] = field(default_factory=dict)  # -> episode -> outcome
                                                                   # (positive controls: goal, placed)
     donors: dict[tuple[str, str], dict[int, int]] = field(default_factory=dict)  # -> episode -> camera demo,
                                                                   # where another episode's (visual-mismatch)
     sources: dict[str, dict] = field(default_factory=dict)      # a consolidated folder: task -> its draw
+
+    @property
+    def checkpoints(self) -> set[str]:
+        return {c for digests in self.file_checkpoints.values() for c in digests}
 
     @property
     def tasks(self) -> list[str]:
@@ -211,7 +214,6 @@ def tally_sources(results_dir: str, sources: dict[str, dict]) -> Tally:
                      "donors"):
             getattr(out, name).update(getattr(part, name))
         out.files += part.files
-        out.checkpoints |= part.checkpoints
     return out
 
 
@@ -249,7 +251,6 @@ def tally(results_dir: str, tasks: Sequence[str] = tuple(TASK_NAMES)) -> Tally:
                 if horizon != int(record["horizon"]):
                     raise ValueError(f"{path}: episode {episode} ran with a horizon of {record['horizon']} policy "
                                      f"calls, other {task} results with {horizon}; rerun it with the same --max-calls")
-                out.checkpoints.add(str(record["checkpoint"]))
             out.outcomes[task, condition] = {e: bool(r["success"]) for e, r in records.items()}
             out.file_checkpoints[task, condition] = tuple(sorted({str(r["checkpoint"]) for r in records.values()}))
             if all(r.get("outcome") for r in records.values()):

@@ -756,6 +756,41 @@ def grip_force(env: Env, body: int) -> float:
                for link in PANDA_FINGER_JOINTS)
 
 
+def force_step(env: Env, body: int, width: float, target: float, gain: float, lo: float, hi: float) -> float:
+    """One call of a grip-force servo: the commanded width moves by gain x (the weaker pad's normal force
+    minus `target` N), clipped to [lo, hi] m."""
+    return width + float(np.clip(gain * (grip_force(env, body) - target), lo, hi))
+
+
+def close_lightly(env: Env, body: int, force: float, close_step: float = 0.002, gain: float = 2e-5,
+                  settle_calls: int = 3) -> Iterator[np.ndarray]:
+    """UniVTAC's adaptive close to a light press: close `close_step` m a call until both pads touch `body`,
+    then servo the weaker pad's normal force to `force` N from 0.3 mm inside the measured width (grasp()
+    instead presses with the fingers' full 20 N)."""
+    width = float(env.last_action[7])
+    while width > 0.0 and len(env.finger_contacts(body)) < 2:
+        width = max(0.0, width - close_step)
+        yield action(env.last_action[:7], width)
+    width = float(env.qpos()[7]) - 3e-4
+    for _ in range(settle_calls):
+        width = force_step(env, body, width, force, gain, -5e-5, 5e-5)
+        yield action(env.last_action[:7], width)
+
+
+def with_grip_force(env: Env, body: int, force: float, moves: Iterator[np.ndarray], gain: float = 2e-5,
+                    regrip_step: float = 5e-4) -> Iterator[np.ndarray]:
+    """The arm motion of `moves` with the grip's normal force servoed to `force` N instead of their width:
+    a light grip that carries `body` but lets it turn between the pads (the slip UniVTAC's gel gives at a
+    fixed width); a pad that loses contact closes by `regrip_step` m a call."""
+    width = float(env.last_action[7])
+    for a in moves:
+        if len(env.finger_contacts(body)) < 2:
+            width -= regrip_step
+        else:
+            width = force_step(env, body, width, force, gain, -5e-5, 5e-5)
+        yield action(a[:7], width)
+
+
 def gravity_rotate(env: Env, body: int, hold_force: float = 1.2, gain: float = 2e-5, max_calls: int = 100,
                    still_calls: int = 8, near_deg: float = 12.0) -> Iterator[np.ndarray]:
     """UniVTAC's gravity_rotate: loosen the grip until the held body swings its z axis up under gravity,
@@ -786,7 +821,7 @@ def gravity_rotate(env: Env, body: int, hold_force: float = 1.2, gain: float = 2
         if still >= still_calls and theta < math.radians(near_deg):
             return
         target = max(0.75 * hold_force, hold_force - 0.02 * max(0, still - 5))   # stuck: ask for a lighter grip
-        width += float(np.clip(gain * (grip_force(env, body) - target), -2e-5, 1e-4))
+        width = force_step(env, body, width, target, gain, -2e-5, 1e-4)
         prev = theta
         yield action(env.last_action[:7], width)
 

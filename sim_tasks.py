@@ -16,9 +16,9 @@ import pybullet as p
 
 from sim_env import (PANDA_FINGER_JOINTS, PANDA_MAX_WIDTH, Env, SimConfig, Task, add_box, add_compound,
                      add_cylinder, add_hole, add_marker, aligned_orn, axis_z, box_urdf_link, cached_text_file,
-                     contact_with, frame_axes, grasp, grasp_pose_for, grasp_xy, gravity_rotate, held_offset, hold,
+                     close_lightly, contact_with, frame_axes, grasp, grasp_pose_for, grasp_xy, gravity_rotate, held_offset, hold,
                      hold_still, lift, line, move_to, point_in_world, pressing, quat, release, rotate_about,
-                     servo_held, tilt_deg, top_down)
+                     servo_held, tilt_deg, top_down, with_grip_force)
 
 # ----------------------------------------------------------------------------- task registry
 
@@ -469,75 +469,130 @@ class PullOutKey(Task):
 
 @register
 class LiftBottle(Task):
-    """Carry a standing bottle to a marked spot and stand it upright against a wall.
+    """Stand a lying bottle up: swing the hand about the bottle's base while it turns between the pads.
 
-    UniVTAC's Lift Bottle sets a bottle upright against a wall. Here the wall
-    (x of its face drawn from [0.57, 0.63]) and the target's lateral position
-    (y in [-0.10, 0.10]) are random, and so is the bottle's start
-    (x in [0.38, 0.46], y in [-0.12, 0.12]; radius 0.028, height 0.13, 0.2 kg).
+    Version 3 (UniVTAC's episode, its envs/lift_bottle.py): a fixed wall (face at x = 0.60); the bottle
+    lies on its side, base toward the wall, its base centre at (wall - 0.08 + U(+-0.01), U(+-0.05)) and
+    its axis yawed U(+-10) degrees (UniVTAC's offsets from its wall's origin; our wall centre is 1 cm behind
+    its face). pre_move, unrecorded, brings the open hand down from above over the point 11 cm from the
+    base along the axis (near the neck; UniVTAC's 13 cm on its longer bottle), the fingers across the axis,
+    pitched U(-15, 0) degrees about the finger axis, each pad 6 mm off the bottle (UniVTAC leaves its
+    gripper open). The demo is the rest, UniVTAC's sequence: close until both pads touch and hold a light
+    grip; gripper_rotate: the grasp point swung 70 degrees about the bottle's lateral axis through its base
+    in 4 moves, the hand's orientation fixed, so the bottle turns in the hand as its neck rises; if it is
+    not then upright with its base no more than 1 cm short of the target, pitch the hand 30 degrees about
+    the grasp point and move the bottle toward the wall by (target x - base x + 0.02); open.
 
-    Success (predicate version 2), all at once and for 1 s (dwell_s) in a row:
-      - the bottle has been lifted, its base at least 2 cm off the table at some call
-        of the episode (version 1 let a bottle dragged along the table pass),
-      - the bottle's centre is within 5 mm (xy) of the target, i.e. touching the wall,
-      - its axis is within 8.1 degrees of vertical (axis . z > 0.99),
-      - its base is within 5 mm of the table,
-      - released: no robot link touches it, and it moves slower than 2 cm/s (it stands by itself).
+    Success (predicate version 3), all at once and for 1 s (dwell_s) in a row, on the base centre against
+    the target (wall - 0.08, 0) on the table: dx > -0.02, |dy| < 0.1, |dz| < 0.002 (UniVTAC's 1 mm, plus
+    our contact's settling), axis . z > 0.99 (UniVTAC's), and, as version 2, released (no robot link) and
+    slower than 2 cm/s. Early stop (UniVTAC's): the bottle still lying (its axis within 8.1 degrees of
+    horizontal; UniVTAC tests the axis against -x, which its own yaw noise can miss) after 60 % of the
+    horizon (UniVTAC's 300 of 500 actions). Version 2 (commit 6051590) carried a standing bottle from a
+    free start to a random spot at a random wall.
+
+    Deviations: the pads' torsional friction (pybullet's spinningFriction, URDF 0.1 m, at which the bottle
+    never turns in the hand: reports/tasks/README.md) is 0.006 m on this task, as on Put Shelf; and the
+    light grip is a force servo (the weaker pad's normal force held at 2 N through the swing, as
+    sim_env.gravity_rotate's), where UniVTAC closes to a 0.2 mm press and holds that width, its gel
+    giving the compliance our rigid pads lack.
     """
     name = "lift_bottle"
     title = "Lift Bottle"
-    decisive = {"bottle": ("bottle", None), "target marker": ("marker", None), "wall": ("wall", None)}
+    decisive = {"bottle": ("bottle", None), "wall": ("wall", None)}
     head_camera = dict(eye=(0.062, 0.640, 0.899), target=(0.481, 0.042, 0.169), fov=25.0)
-    horizon = 150
-    predicate_text = ("bottle lifted >= 2 cm at some call, then its centre within 5 mm (xy) of the wall target, axis.z > 0.99, "
-                      "on the table (5 mm), released (no robot link), < 2 cm/s; for 1 s")
+    horizon = 150                        # about 1.7x the expert's 83-90 calls
+    predicate_version = "3"
+    predicate_text = ("bottle base within dx > -0.02, |dy| < 0.1, |dz| < 0.002 of the target 8 cm before the wall, "
+                      "axis.z > 0.99, released (no robot link), < 2 cm/s; for 1 s; early stop: still lying at 60 % of the horizon")
     radius, height, mass = 0.028, 0.13, 0.2
-    xy_tol, z_tol, min_cos, max_speed, lift_min = 0.005, 0.005, 0.99, 0.02, 0.02
+    wall_face, target_back = 0.60, 0.08
+    grasp_from_base = 0.11
+    pad_spinning_friction = 0.006        # m, on both finger pads (the URDF's 0.1 m: no turn in the hand)
+    grip_n, swing_deg, swing_moves, swing_speed = 4.0, 70.0, 4, 0.05
+    min_dx, max_dy, z_tol, min_cos, max_speed = -0.02, 0.1, 0.002, 0.99, 0.02
+    lying_sin, lying_after = math.sin(math.radians(8.1)), 0.6
 
     def build(self, env, rng):
-        face_x = rng.uniform(0.57, 0.63)
-        target = np.array([face_x - self.radius, rng.uniform(-0.10, 0.10)])
-        start = np.array([rng.uniform(0.38, 0.46), rng.uniform(-0.12, 0.12)])
-        wall = add_box(env, (face_x + 0.01, 0.0, 0.06), (0.01, 0.22, 0.06), (0.55, 0.55, 0.6, 1))
-        marker = add_marker(env, (*target, 0.0005), self.radius, (0.9, 0.2, 0.2, 1))
-        bottle = add_cylinder(env, (*start, self.height / 2), self.radius, self.height, BOTTLE_RGBA, self.mass)
-        return dict(bottle=bottle, wall=wall, target=target, marker=marker, lifted=False)
+        for link in PANDA_FINGER_JOINTS:
+            p.changeDynamics(env.robot, link, spinningFriction=self.pad_spinning_friction, physicsClientId=env.client)
+        wall_x = self.wall_face + 0.01
+        target = np.array([wall_x - self.target_back, 0.0, 0.0])
+        base = np.array([target[0] + rng.uniform(-0.01, 0.01), rng.uniform(-0.05, 0.05), self.radius])
+        yaw = rng.uniform(-math.pi / 18, math.pi / 18)
+        axis = np.array([-math.cos(yaw), -math.sin(yaw), 0.0])          # base -> neck, toward the robot
+        wall = add_box(env, (wall_x, 0.0, 0.06), (0.01, 0.22, 0.06), (0.55, 0.55, 0.6, 1))
+        # lying: the local z axis along `axis`; rolling friction: a lying cylinder drifts into a roll otherwise
+        bottle = add_cylinder(env, base + axis * self.height / 2, self.radius, self.height, BOTTLE_RGBA, self.mass,
+                              orn=quat((0.0, -math.pi / 2, yaw)), rolling_friction=0.002)
+        return dict(bottle=bottle, wall=wall, target=target, held=bottle, yaw=yaw)
 
-    def track(self, env):
-        base_z = env.body_pose(env.scene["bottle"])[0][2] - self.height / 2
-        env.scene["lifted"] = env.scene["lifted"] or base_z > self.lift_min
+    def base(self, env) -> np.ndarray:
+        return point_in_world(env, env.scene["bottle"], (0.0, 0.0, -self.height / 2))
+
+    def pre_move(self, env, rng):
+        """UniVTAC's pre_move: the open hand over the neck at the drawn pitch, fingers across the axis."""
+        s = env.scene
+        pitch = math.radians(rng.uniform(-15.0, 0.0))
+        base, neck = self.base(env), point_in_world(env, s["bottle"], (0.0, 0.0, self.height / 2))
+        g = base + (neck - base) * self.grasp_from_base / self.height
+        lateral = np.array([-math.sin(s["yaw"]), math.cos(s["yaw"]), 0.0])
+        hand = rotate_about(top_down(s["yaw"]), lateral, pitch)        # fingers along `lateral`, pitched about it
+        width = 2 * self.radius + 0.012
+        yield from move_to(env, g + (0.0, 0.0, 0.08), hand, speed=0.3, width=width)
+        yield from move_to(env, g, hand, speed=0.1)
+        yield from hold(env, 3)
+        s["start_pitch"], s["lateral"] = pitch, lateral
+
+    def early_stop(self, env):
+        return (env.calls >= self.lying_after * self.horizon
+                and abs(axis_z(env, env.scene["bottle"])[2]) < self.lying_sin)
 
     def predicate(self, env):
         s = env.scene
-        pos, _ = env.body_pose(s["bottle"])
-        return bool(s["lifted"]
-                    and np.linalg.norm(pos[:2] - s["target"]) < self.xy_tol
+        d = self.base(env) - s["target"]
+        return bool(d[0] > self.min_dx and abs(d[1]) < self.max_dy and abs(d[2]) < self.z_tol
                     and axis_z(env, s["bottle"])[2] > self.min_cos
-                    and abs(pos[2] - self.height / 2) < self.z_tol
                     and env.released(s["bottle"])
                     and env.body_speed(s["bottle"]) < self.max_speed)
 
     def expert(self, env):
+        b = env.scene["bottle"]
+        yield from close_lightly(env, b, self.grip_n)
+        yield from with_grip_force(env, b, self.grip_n, self.gripper_rotate(env))
+        yield from grasp(env, b)          # grip again: the bottle hangs from the pads, its base off the table
+        yield from self.straighten(env)
+        yield from release(env, width=2 * self.radius + 0.02, calls=4)
+        yield from lift(env, 0.05)
+        yield from hold_still(env)
+
+    def gripper_rotate(self, env):
+        """UniVTAC's gripper_rotate: swing the grasp point about the bottle's lateral axis through its base by
+        swing_deg in swing_moves moves, the hand's orientation fixed."""
+        s = env.scene
+        pivot = self.base(env)
+        ee, eo = env.fk(env.last_action[:7])
+        for i in range(1, self.swing_moves + 1):
+            turn = rotate_about((0.0, 0.0, 0.0, 1.0), s["lateral"], math.radians(self.swing_deg) * i / self.swing_moves)
+            yield from move_to(env, pivot + frame_axes(turn) @ (ee - pivot), eo, speed=self.swing_speed)
+
+    def straighten(self, env):
+        """UniVTAC's mid-check and fallback: if the bottle is still tilted, pitch the hand 30 degrees about the
+        grasp point; if its base is over 1 cm short of the target, move it toward the wall by (target x -
+        base x + 0.02). Ours then lowers it until its base touches the table (UniVTAC's base never left it;
+        with our light grip the bottle swings to hang from the pads)."""
         s = env.scene
         b = s["bottle"]
-        pos, _ = env.body_pose(b)
-        grasp_z = self.height - 0.035                 # the palm sits ~0.040 m above the grasp target
-        down = top_down(0.0)
-        gx, gy = grasp_xy(pos, 0.0, self.grasp_offset)
-        yield from move_to(env, (gx, gy, grasp_z + 0.08), down, width=PANDA_MAX_WIDTH)
-        yield from move_to(env, (gx, gy, grasp_z), down, speed=0.08)
-        yield from grasp(env, b)
-        yield from lift(env, 0.03)
-        tx, ty = s["target"]
-        yield from move_to(env, (tx - 0.025, ty, grasp_z + 0.03), speed=0.12)
-        yield from move_to(env, (tx - 0.025, ty, grasp_z + 0.004), speed=0.05)
-        # slide toward the wall until the bottle touches it: contact, not geometry, ends the approach
-        yield from move_to(env, (tx + 0.01, ty, grasp_z + 0.004), speed=0.03, until=contact_with(env, b, s["wall"]))
-        yield from move_to(env, env.fk(env.last_action[:7])[0] - (0.0, 0.0, 0.006), speed=0.02,
+        if axis_z(env, b)[2] <= self.min_cos:
+            ee, eo = env.fk(env.last_action[:7])
+            yield from move_to(env, ee, rotate_about(eo, s["lateral"], math.pi / 6), rot_speed=0.5)
+        ee, _ = env.fk(env.last_action[:7])
+        dx = s["target"][0] - self.base(env)[0]
+        if dx > 0.01:
+            yield from move_to(env, ee + (dx + 0.02, 0.0, 0.0), speed=0.05)
+        ee, _ = env.fk(env.last_action[:7])
+        yield from move_to(env, ee - (0.0, 0.0, self.base(env)[2] + 0.005), speed=0.02,
                            until=contact_with(env, b, env.table))
-        yield from release(env, width=PANDA_MAX_WIDTH, calls=4)
-        yield from lift(env, 0.08)
-        yield from hold_still(env)
 
 
 # Insertion tasks (UniVTAC Insert HDMI / Hole / Tube). Every fixture is a

@@ -72,7 +72,7 @@ def test_expert_succeeds_on_two_fixed_seeds(envs, name):
 def test_holding_the_initial_joints_fails(envs, name):
     env = envs[name]
     ep = sim_env.run_expert(env, 0, render=False, policy=hold_initial_joints(env))
-    assert not ep.success and len(ep.action_calls) == env.horizon
+    assert not ep.success and (len(ep.action_calls) == env.horizon or env.failed)   # or a version 3 early stop
 
 
 def test_off_centre_grasp_fails_put_shelf_version_2():

@@ -44,12 +44,8 @@ def test_shortcut_fails(envs, task, name):
 
 
 def test_shortcuts_reach_what_version_1_counted(envs):
-    """The shortcuts really do the thing version 1 accepted: a bottle at its target that was never lifted,
-    a plug fully in the port but let go, a gripped key pulled on without turning (it stays in its seat)."""
-    env = envs("lift_bottle")
-    sim_env.run_expert(env, 0, render=False, policy=audit.bottle_dragged_to_the_wall(env))
-    pos, _ = env.body_pose(env.scene["bottle"])
-    assert np.linalg.norm(pos[:2] - env.scene["target"]) < env.task.xy_tol and not env.scene["lifted"]
+    """The shortcuts really do the thing version 1 accepted: a plug fully in the port but let go, a gripped
+    key pulled on without turning (it stays in its seat)."""
     env = envs("insert_hdmi")
     sim_env.run_expert(env, 2, render=False, policy=audit.plug_dropped_from_the_hover_point(env))  # v3: seed 0's tips
     assert env.task.inserted(env) and not env.finger_contacts(env.scene["held"])
@@ -161,17 +157,6 @@ def test_object_supported_by_the_hand_is_not_released(envs):
     pos, _ = env.body_pose(bottle)
     assert np.all(np.abs(pos - target) < task.tol) and sim_env.tilt_deg(env, bottle) < task.max_tilt
     assert not env.released(bottle) and not env.predicate()
-
-
-def test_lift_bottle_target_changes_the_head_camera_image(envs):
-    env = envs("lift_bottle")
-    for seed in range(4):
-        env.reset(seed, render=False)
-        with_marker = env.render_camera("cam_high").astype(int)
-        p.removeBody(env.scene["marker"], physicsClientId=env.client)
-        without = env.render_camera("cam_high").astype(int)
-        changed = int((np.abs(with_marker - without).sum(-1) > 30).sum())
-        assert changed >= 4, f"seed {seed}: the target marker covers {changed} px of cam_high"
 
 
 @pytest.mark.parametrize("name", RELEASE_TASKS)

@@ -266,3 +266,53 @@ def test_put_shelf_stops_when_a_pad_is_pressed_deeper_than_3_mm(envs):
     p.removeBody(body, physicsClientId=env.client)
     p.performCollisionDetection(physicsClientId=env.client)
     assert not task.early_stop(env)
+
+
+def test_lift_bottle_starts_open_around_the_lying_bottle_and_the_pitch_sets_the_in_hand_pose(envs):
+    """Version 3 (UniVTAC's Lift Bottle): the first frame has the bottle lying and the fingers open around it
+    (no pad touches it), the grasp point over the spot grasp_from_base along its axis, the hand pitched the
+    drawn U(-15, 0) degrees; once the expert's light grip closes, the bottle's pose in the hand differs
+    between two seeds by about the difference of their pitches."""
+    env, task = envs["lift_bottle"], st.TASKS["lift_bottle"]
+    pitches, poses = [], []
+    for seed in (0, 1):
+        env.reset(seed, render=False)
+        s, b = env.scene, env.scene["bottle"]
+        assert env.calls == 0 and not env.finger_contacts(b) and not env.failed and not env.predicate()
+        assert abs(sim_env.axis_z(env, b)[2]) < task.lying_sin
+        base, neck = task.base(env), sim_env.point_in_world(env, b, (0.0, 0.0, task.height / 2))
+        ee, _ = env.link_pose()
+        np.testing.assert_allclose(ee, base + (neck - base) * task.grasp_from_base / task.height, atol=0.004)
+        assert -15.0 <= np.degrees(s["start_pitch"]) <= 0.0
+        for a in sim_env.close_lightly(env, b, task.grip_n):
+            env.step(a, render=False)
+        assert env.finger_contacts(b) == {9, 10}
+        pitches.append(s["start_pitch"])
+        poses.append(sim_env.held_offset(env, b)[1])
+    turn = np.degrees(np.linalg.norm(sim_env.rotation_error(*poses)))
+    assert turn == pytest.approx(abs(np.degrees(pitches[0] - pitches[1])), abs=2.0) and turn > 1.0
+
+
+def test_lift_bottle_needs_the_slip_and_its_predicate_fails_near_misses(envs):
+    """The expert's final state passes; the same state fails with the base 3 cm short of the target or the
+    bottle tilted 20 degrees; swinging it in the full grip, where it cannot turn between the pads, fails
+    (tools.audit)."""
+    from tools import audit
+    env, task = envs["lift_bottle"], st.TASKS["lift_bottle"]
+    assert sim_env.run_expert(env, 0, render=False).success and env.predicate()
+    b, target = env.scene["bottle"], env.scene["target"]
+    up = np.array([0.0, 0.0, task.height / 2])
+    for centre, orn in ((target + up - (0.03, 0.0, 0.0), (0, 0, 0, 1)), (target + up, p.getQuaternionFromEuler((0.35, 0, 0)))):
+        p.resetBasePositionAndOrientation(b, list(centre), list(orn), physicsClientId=env.client)
+        assert not env.predicate()
+    p.resetBasePositionAndOrientation(b, list(target + up), [0, 0, 0, 1], physicsClientId=env.client)
+    assert env.predicate()
+    assert not sim_env.run_expert(env, 0, render=False, policy=audit.bottle_swung_in_a_full_grip(env)).success
+
+
+def test_lift_bottle_stops_when_the_bottle_still_lies_at_60_percent_of_the_horizon(envs):
+    """UniVTAC's early stop: a policy that never lifts the bottle ends at 60 % of the horizon, a failure."""
+    env, task = envs["lift_bottle"], st.TASKS["lift_bottle"]
+    ep = sim_env.run_expert(env, 0, render=False, policy=sim_env.hold_still(env))
+    assert not ep.success and env.failed and len(ep.action_calls) == int(np.ceil(task.lying_after * env.horizon))
+    assert task.outcome(env) == {"early_stop": True}

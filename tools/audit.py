@@ -52,21 +52,28 @@ def key_jiggled_out(env):
     yield from sim_env.hold_still(env)
 
 
-def bottle_dragged_to_the_wall(env):
-    """Lift Bottle without lifting: grasp, slide the bottle along the table to the target, let go."""
-    task, s = env.task, env.scene
-    b = s["bottle"]
-    pos, _ = env.body_pose(b)
-    grasp_z = task.height - 0.035
-    down = sim_env.top_down(0.0)
-    yield from sim_env.move_to(env, (pos[0], pos[1], grasp_z + 0.08), down, width=sim_env.PANDA_MAX_WIDTH)
-    yield from sim_env.move_to(env, (pos[0], pos[1], grasp_z), down, speed=0.08)
+def bottle_swung_in_a_full_grip(env):
+    """Lift Bottle v3 without the controlled slip: the expert's swing, regrip and set-down, but the bottle
+    held in the full 20 N grip from the start (it can only turn with the hand)."""
+    task, b = env.task, env.scene["bottle"]
     yield from sim_env.grasp(env, b)
-    tx, ty = s["target"]
-    yield from sim_env.move_to(env, (tx - 0.025, ty, grasp_z + 0.001), speed=0.05)
-    yield from sim_env.move_to(env, (tx + 0.01, ty, grasp_z + 0.001), speed=0.03, until=sim_env.contact_with(env, b, s["wall"]))
-    yield from sim_env.release(env, width=sim_env.PANDA_MAX_WIDTH, calls=4)
-    yield from sim_env.lift(env, 0.08)
+    yield from task.gripper_rotate(env)
+    yield from task.straighten(env)
+    yield from sim_env.release(env, width=2 * task.radius + 0.02, calls=4)
+    yield from sim_env.lift(env, 0.05)
+    yield from sim_env.hold_still(env)
+
+
+def bottle_lifted_by_the_neck(env):
+    """Lift Bottle v3 without the swing: the light grip, then straight up, so the bottle hangs from the pads;
+    then the expert's set-down. The same slip between the pads, reached without gripper_rotate."""
+    task, b = env.task, env.scene["bottle"]
+    yield from sim_env.close_lightly(env, b, task.grip_n)
+    yield from sim_env.with_grip_force(env, b, task.grip_n, sim_env.lift(env, 0.10, speed=task.swing_speed))
+    yield from sim_env.grasp(env, b)
+    yield from task.straighten(env)
+    yield from sim_env.release(env, width=2 * task.radius + 0.02, calls=4)
+    yield from sim_env.lift(env, 0.05)
     yield from sim_env.hold_still(env)
 
 
@@ -163,7 +170,7 @@ def calls_after_release(action_calls) -> int | None:
 SHORTCUTS = {
     "put_shelf": {"place tilted, without the swing": bottle_placed_tilted},
     "pull_out_key": {"pull without turning": key_pulled_without_turning, "pull while jiggling": key_jiggled_out},
-    "lift_bottle": {"drag without lifting": bottle_dragged_to_the_wall},
+    "lift_bottle": {"swing in a full grip (no slip)": bottle_swung_in_a_full_grip},
     "insert_hdmi": {"drop the plug at the hover point": plug_dropped_from_the_hover_point},
     "insert_hole": {"push down without tilting": peg_pushed_down_upright},
 }
@@ -183,6 +190,7 @@ UNAIMED = {
 # should be), but a policy could succeed without the demos' contact skill. Counted and reported, not failed.
 OTHER_ROUTES = {
     "put_shelf": {"place without pitching": bottle_placed_unpitched},
+    "lift_bottle": {"lift by the neck, no swing": bottle_lifted_by_the_neck},
 }
 
 

@@ -11,6 +11,10 @@ it took, and whether the bottle was dropped.
 
     PYTHONPATH=. python reports/tasks/scripts/gravity_rotate_probe.py            # the table in ../README.md
 
+The table in ../README.md was measured at commit 2156ba1, on Put Shelf version 2's scene (the bottle
+standing at the arm's reach, nothing in hand at reset); version 3's reset already grasps the bottle, so
+the script reproduces that table only at that commit (`git worktree add /tmp/probe 2156ba1`).
+
 The bottle pivots about the line through its two pad contacts only when the pads' torsional friction
 (spinningFriction x normal force) is below gravity's torque; the Panda URDF's 0.1 m holds any swing until
 the grip is too weak to carry the bottle at all.

@@ -9,6 +9,11 @@ offset) and prints, per finger-pad torsional friction (pybullet's spinningFricti
 bottle's tilt from vertical and its base height after the swing (upright on the table: 0 deg, 0 m).
 
     PYTHONPATH=. python reports/tasks/scripts/gripper_rotate_probe.py            # the figures in ../README.md
+
+The table in ../README.md was measured at commit 2156ba1, when Lift Bottle was version 2 (the script stages
+its own lying bottle and only reuses the task's wall). Its grip is grasp()'s full 20 N; the light,
+force-servoed grip with which Lift Bottle version 3 swings the bottle upright is measured by
+`lift_bottle_swing.py`.
 """
 from __future__ import annotations
 
@@ -22,7 +27,7 @@ from sim_env import (PANDA_FINGER_JOINTS, PANDA_MAX_WIDTH, Env, SimConfig, add_c
 from sim_tasks import BOTTLE_RGBA, TASKS
 
 SEEDS = range(100, 105)                     # development scene seeds; no policy is involved
-SPINS = (None, 0.012, 0.005)                # None: the Panda URDF's 0.1 m
+SPINS = (0.1, 0.012, 0.005)                 # 0.1 m: the Panda URDF's (set explicitly: version 3 lowers it)
 RADIUS, HEIGHT, MASS, WALL_X = 0.028, 0.13, 0.2, 0.60
 
 
@@ -33,14 +38,13 @@ def run(env: Env, *moves) -> None:
             env.step(act, render=False)
 
 
-def probe(env: Env, seed: int, spin: float | None) -> tuple[float, float]:
+def probe(env: Env, seed: int, spin: float) -> tuple[float, float]:
     env.reset(seed, render=False)
     c, s, rng = env.client, env.scene, np.random.default_rng(seed)
     p.resetBasePositionAndOrientation(s["bottle"], [0, 1, 0.1], [0, 0, 0, 1], physicsClientId=c)   # out of the way
     p.resetBasePositionAndOrientation(s["wall"], [WALL_X + 0.01, 0, 0.06], [0, 0, 0, 1], physicsClientId=c)
-    if spin is not None:
-        for link in PANDA_FINGER_JOINTS:
-            p.changeDynamics(env.robot, link, spinningFriction=spin, physicsClientId=c)
+    for link in PANDA_FINGER_JOINTS:
+        p.changeDynamics(env.robot, link, spinningFriction=spin, physicsClientId=c)
     base = np.array([WALL_X - 0.08 + rng.uniform(-0.01, 0.01), rng.uniform(-0.05, 0.05), RADIUS])
     lying = p.getQuaternionFromEuler([0, -math.pi / 2, 0])        # axis along world -x: the neck toward the robot
     bottle = add_cylinder(env, base - (HEIGHT / 2, 0, 0), RADIUS, HEIGHT, BOTTLE_RGBA, MASS, orn=lying)
@@ -67,7 +71,7 @@ def main() -> None:
     print("|---|---|---|")
     for spin in SPINS:
         rows = [probe(env, seed, spin) for seed in SEEDS]
-        print(f"| {'URDF 0.1' if spin is None else spin} | {' '.join(f'{t:.0f}' for t, _ in rows)} | "
+        print(f"| {'URDF 0.1' if spin == 0.1 else spin} | {' '.join(f'{t:.0f}' for t, _ in rows)} | "
               f"{' '.join(f'{z * 1e3:.0f}' for _, z in rows)} |")
     env.close()
 

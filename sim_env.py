@@ -595,12 +595,6 @@ def box_urdf_link(name: str, mass: float, boxes: Boxes, rgba) -> str:
             f'<inertia ixx="{inertia}" iyy="{inertia}" izz="{inertia}" ixy="0" ixz="0" iyz="0"/></inertial>{shapes}</link>')
 
 
-def add_marker(env: Env, pos, radius: float, rgba) -> int:
-    """A visual-only flat disc (no collision) marking a target on the table."""
-    vis = p.createVisualShape(p.GEOM_CYLINDER, radius=radius, length=0.001, rgbaColor=rgba, physicsClientId=env.client)
-    return p.createMultiBody(0, -1, vis, pos, physicsClientId=env.client)
-
-
 def frame_axes(orn) -> np.ndarray:
     """(3, 3) rotation matrix of a quaternion; column i is the frame's axis i in the world."""
     return np.array(p.getMatrixFromQuaternion(list(orn))).reshape(3, 3)

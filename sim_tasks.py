@@ -15,7 +15,7 @@ import numpy as np
 import pybullet as p
 
 from sim_env import (PANDA_FINGER_JOINTS, PANDA_MAX_WIDTH, Env, SimConfig, Task, add_box, add_compound,
-                     add_cylinder, add_hole, add_marker, aligned_orn, axis_z, box_urdf_link, cached_text_file,
+                     add_cylinder, add_hole, aligned_orn, axis_z, box_urdf_link, cached_text_file,
                      close_lightly, contact_with, frame_axes, grasp, grasp_pose_for, grasp_xy, gravity_rotate, held_offset, hold,
                      hold_still, lift, line, move_to, point_in_world, pressing, quat, release, rotate_about,
                      servo_held, tilt_deg, top_down, with_grip_force)

@@ -467,107 +467,83 @@ class PullOutKey(Task):
 
 
 
-@register
-class LiftBottle(Task):
-    """Stand a lying bottle up: swing the hand about the bottle's base while it turns between the pads.
+class SwingUp(Task):
+    """A lying cylinder stood up by UniVTAC's gripper_rotate, the skill Lift Bottle and Lift Can share.
 
-    Version 3 (UniVTAC's episode, its envs/lift_bottle.py): a fixed wall (face at x = 0.60); the bottle
-    lies on its side, base toward the wall, its base centre at (wall - 0.08 + U(+-0.01), U(+-0.05)) and
-    its axis yawed U(+-10) degrees (UniVTAC's offsets from its wall's origin; our wall centre is 1 cm behind
-    its face). pre_move, unrecorded, brings the open hand down from above over the point 11 cm from the
-    base along the axis (near the neck; UniVTAC's 13 cm on its longer bottle), the fingers across the axis,
-    pitched U(-15, 0) degrees about the finger axis, each pad 6 mm off the bottle (UniVTAC leaves its
-    gripper open). The demo is the rest, UniVTAC's sequence: close until both pads touch and hold a light
-    grip; gripper_rotate: the grasp point swung 70 degrees about the bottle's lateral axis through its base
-    in 4 moves, the hand's orientation fixed, so the bottle turns in the hand as its neck rises; if it is
-    not then upright with its base no more than 1 cm short of the target, pitch the hand 30 degrees about
-    the grasp point and move the bottle toward the wall by (target x - base x + 0.02); open.
+    pre_move, unrecorded, brings the open hand down from above over the point `grasp_from_base` along the
+    axis from the base (the end that stays down), the fingers across the axis, pitched by the drawn
+    `pitch_deg` about the finger axis (UniVTAC's in-hand variation). The demo starts with the light grip
+    (sim_env.close_lightly) and gripper_rotate: the grasp point swung swing_deg about the object's lateral
+    axis through its base in swing_moves moves, the hand's orientation fixed, so the object turns between
+    the pads as its top end rises (sim_env.with_grip_force keeps the grip light through the swing).
 
-    Success (predicate version 3), all at once and for 1 s (dwell_s) in a row, on the base centre against
-    the target (wall - 0.08, 0) on the table: dx > -0.02, |dy| < 0.1, |dz| < 0.002 (UniVTAC's 1 mm, plus
-    our contact's settling), axis . z > 0.99 (UniVTAC's), and, as version 2, released (no robot link) and
-    slower than 2 cm/s. Early stop (UniVTAC's): the bottle still lying (its axis within 8.1 degrees of
-    horizontal; UniVTAC tests the axis against -x, which its own yaw noise can miss) after 60 % of the
-    horizon (UniVTAC's 300 of 500 actions). Version 2 (commit 6051590) carried a standing bottle from a
-    free start to a random spot at a random wall.
-
-    Deviations: the pads' torsional friction (pybullet's spinningFriction, URDF 0.1 m, at which the bottle
-    never turns in the hand: reports/tasks/README.md) is 0.006 m on this task, as on Put Shelf; and the
-    light grip is a force servo (the weaker pad's normal force held at 2 N through the swing, as
-    sim_env.gravity_rotate's), where UniVTAC closes to a 0.2 mm press and holds that width, its gel
-    giving the compliance our rigid pads lack.
+    Deviations (both tasks): the pads' torsional friction (pybullet's spinningFriction; the Panda URDF's
+    0.1 m lets nothing turn in the hand, reports/tasks/README.md) is 0.006 m, as on Put Shelf; the light
+    grip is a force servo (the weaker pad's normal force held at grip_n), where UniVTAC closes to a 0.2 mm
+    press and holds that width, its gel giving the compliance our rigid pads lack. With that grip the
+    object swings to hang from the pads, its base off the table, so ours grips again and lowers it until
+    it touches the table before opening (UniVTAC's base stays down).
     """
-    name = "lift_bottle"
-    title = "Lift Bottle"
-    decisive = {"bottle": ("bottle", None), "wall": ("wall", None)}
+    cameras = ("cam_high",)
+    # from the robot's left, over the swing (version 2's Lift Can camera, behind the shoulder, sees the hand
+    # over the can instead of the can: 3 px at the first frame)
     head_camera = dict(eye=(0.062, 0.640, 0.899), target=(0.481, 0.042, 0.169), fov=25.0)
-    horizon = 150                        # about 1.7x the expert's 83-90 calls
-    predicate_version = "3"
-    predicate_text = ("bottle base within dx > -0.02, |dy| < 0.1, |dz| < 0.002 of the target 8 cm before the wall, "
-                      "axis.z > 0.99, released (no robot link), < 2 cm/s; for 1 s; early stop: still lying at 60 % of the horizon")
-    radius, height, mass = 0.028, 0.13, 0.2
-    wall_face, target_back = 0.60, 0.08
-    grasp_from_base = 0.11
-    pad_spinning_friction = 0.006        # m, on both finger pads (the URDF's 0.1 m: no turn in the hand)
+    height: float
+    grasp_from_base: float               # m along the axis from the base to the grasp point
+    grasp_below_axis = 0.0               # m: the grasp point under the axis, but no lower than min_grasp_z
+    min_grasp_z = 0.02                   # m: lower, the pitched fingertips meet the table before the object
+    pitch_deg: tuple[float, float]       # the hand's drawn pitch about the finger axis
+    open_margin = 0.006                  # m: each open pad's distance from the object at the first frame
+    pad_spinning_friction = 0.006        # m, on both finger pads
     grip_n, swing_deg, swing_moves, swing_speed = 4.0, 70.0, 4, 0.05
-    min_dx, max_dy, z_tol, min_cos, max_speed = -0.02, 0.1, 0.002, 0.99, 0.02
-    lying_sin, lying_after = math.sin(math.radians(8.1)), 0.6
+    min_cos, max_speed = 0.99, 0.02
 
-    def build(self, env, rng):
+    def lay(self, env, base, yaw: float, radius: float, mass: float, rgba) -> int:
+        """The lying cylinder, its base centre at `base`, its axis (base -> top) yawed `yaw` from -x."""
         for link in PANDA_FINGER_JOINTS:
             p.changeDynamics(env.robot, link, spinningFriction=self.pad_spinning_friction, physicsClientId=env.client)
-        wall_x = self.wall_face + 0.01
-        target = np.array([wall_x - self.target_back, 0.0, 0.0])
-        base = np.array([target[0] + rng.uniform(-0.01, 0.01), rng.uniform(-0.05, 0.05), self.radius])
-        yaw = rng.uniform(-math.pi / 18, math.pi / 18)
-        axis = np.array([-math.cos(yaw), -math.sin(yaw), 0.0])          # base -> neck, toward the robot
-        wall = add_box(env, (wall_x, 0.0, 0.06), (0.01, 0.22, 0.06), (0.55, 0.55, 0.6, 1))
-        # lying: the local z axis along `axis`; rolling friction: a lying cylinder drifts into a roll otherwise
-        bottle = add_cylinder(env, base + axis * self.height / 2, self.radius, self.height, BOTTLE_RGBA, self.mass,
-                              orn=quat((0.0, -math.pi / 2, yaw)), rolling_friction=0.002)
-        return dict(bottle=bottle, wall=wall, target=target, held=bottle, yaw=yaw)
+        axis = np.array([-math.cos(yaw), -math.sin(yaw), 0.0])          # toward the robot
+        # the local z axis along `axis`; rolling friction: a lying cylinder drifts into a roll otherwise
+        return add_cylinder(env, np.asarray(base) + axis * self.height / 2, radius, self.height, rgba, mass,
+                            orn=quat((0.0, -math.pi / 2, yaw)), rolling_friction=0.002)
 
     def base(self, env) -> np.ndarray:
-        return point_in_world(env, env.scene["bottle"], (0.0, 0.0, -self.height / 2))
+        return point_in_world(env, env.scene["held"], (0.0, 0.0, -self.height / 2))
 
     def pre_move(self, env, rng):
-        """UniVTAC's pre_move: the open hand over the neck at the drawn pitch, fingers across the axis."""
+        """UniVTAC's pre_move: the open hand over the grasp point at the drawn pitch, fingers across the axis."""
         s = env.scene
-        pitch = math.radians(rng.uniform(-15.0, 0.0))
-        base, neck = self.base(env), point_in_world(env, s["bottle"], (0.0, 0.0, self.height / 2))
-        g = base + (neck - base) * self.grasp_from_base / self.height
+        pitch = math.radians(rng.uniform(*self.pitch_deg))
+        base, top = self.base(env), point_in_world(env, s["held"], (0.0, 0.0, self.height / 2))
+        g = base + (top - base) * self.grasp_from_base / self.height
+        g[2] = max(g[2] - self.grasp_below_axis, self.min_grasp_z)
         lateral = np.array([-math.sin(s["yaw"]), math.cos(s["yaw"]), 0.0])
         hand = rotate_about(top_down(s["yaw"]), lateral, pitch)        # fingers along `lateral`, pitched about it
-        width = 2 * self.radius + 0.012
-        yield from move_to(env, g + (0.0, 0.0, 0.08), hand, speed=0.3, width=width)
+        width = min(2 * s["radius"] + 2 * self.open_margin, PANDA_MAX_WIDTH)
+        # over the grasp point first, then pitched there: in one move with the pitch the IK can jump branch
+        # and the arm sweep the object off the table
+        yield from move_to(env, g + (0.0, 0.0, 0.08), top_down(s["yaw"]), speed=0.3, width=width)
+        yield from move_to(env, g + (0.0, 0.0, 0.08), hand, rot_speed=1.0)
         yield from move_to(env, g, hand, speed=0.1)
         yield from hold(env, 3)
         s["start_pitch"], s["lateral"] = pitch, lateral
 
-    def early_stop(self, env):
-        return (env.calls >= self.lying_after * self.horizon
-                and abs(axis_z(env, env.scene["bottle"])[2]) < self.lying_sin)
+    def upright(self, env) -> bool:
+        return abs(axis_z(env, env.scene["held"])[2]) > self.min_cos
 
-    def predicate(self, env):
-        s = env.scene
-        d = self.base(env) - s["target"]
-        return bool(d[0] > self.min_dx and abs(d[1]) < self.max_dy and abs(d[2]) < self.z_tol
-                    and axis_z(env, s["bottle"])[2] > self.min_cos
-                    and env.released(s["bottle"])
-                    and env.body_speed(s["bottle"]) < self.max_speed)
+    def stands_alone(self, env) -> bool:
+        """Released (no robot link touches it) and slower than max_speed: it stands by itself."""
+        held = env.scene["held"]
+        return env.released(held) and env.body_speed(held) < self.max_speed
 
-    def expert(self, env):
-        b = env.scene["bottle"]
-        yield from close_lightly(env, b, self.grip_n)
-        yield from with_grip_force(env, b, self.grip_n, self.gripper_rotate(env))
-        yield from grasp(env, b)          # grip again: the bottle hangs from the pads, its base off the table
-        yield from self.straighten(env)
-        yield from release(env, width=2 * self.radius + 0.02, calls=4)
-        yield from lift(env, 0.05)
-        yield from hold_still(env)
+    def swing(self, env):
+        """The light grip, then gripper_rotate under it."""
+        held = env.scene["held"]
+        yield from close_lightly(env, held, self.grip_n)
+        yield from with_grip_force(env, held, self.grip_n, self.gripper_rotate(env))
 
     def gripper_rotate(self, env):
-        """UniVTAC's gripper_rotate: swing the grasp point about the bottle's lateral axis through its base by
+        """UniVTAC's gripper_rotate: swing the grasp point about the lateral axis through the base by
         swing_deg in swing_moves moves, the hand's orientation fixed."""
         s = env.scene
         pivot = self.base(env)
@@ -576,23 +552,92 @@ class LiftBottle(Task):
             turn = rotate_about((0.0, 0.0, 0.0, 1.0), s["lateral"], math.radians(self.swing_deg) * i / self.swing_moves)
             yield from move_to(env, pivot + frame_axes(turn) @ (ee - pivot), eo, speed=self.swing_speed)
 
+    def set_down(self, env, width: float):
+        """Lower the hanging object until it touches the table, open to `width`, lift the hand away."""
+        held = env.scene["held"]
+        lowest = min(point_in_world(env, held, (0.0, 0.0, side * self.height / 2))[2] for side in (-1, 1))
+        ee, _ = env.fk(env.last_action[:7])
+        yield from move_to(env, ee - (0.0, 0.0, lowest + 0.005), speed=0.02, until=contact_with(env, held, env.table))
+        yield from release(env, width=width, calls=4)
+        yield from lift(env, 0.05)
+        yield from hold_still(env)
+
+
+@register
+class LiftBottle(SwingUp):
+    """Stand a lying bottle up against a wall by swinging it about its base while it turns between the pads.
+
+    Version 3 (UniVTAC's episode, its envs/lift_bottle.py): a fixed wall (face at x = 0.60); the bottle
+    (radius 0.028, height 0.13, 0.2 kg) lies on its side, base toward the wall, its base centre at
+    (wall - 0.08 + U(+-0.01), U(+-0.05)) and its axis yawed U(+-10) degrees (UniVTAC's offsets from its
+    wall's origin; our wall centre is 1 cm behind its face). SwingUp's pre_move: the grasp point 11 cm from
+    the base (near the neck; UniVTAC's 13 cm on its longer bottle), the pitch U(-15, 0) degrees, each open
+    pad 6 mm off the bottle (UniVTAC leaves its gripper open). The demo is the rest, UniVTAC's sequence:
+    SwingUp's swing; then, if the bottle is still tilted, the hand pitched 30 degrees about the grasp point,
+    and if its base is over 1 cm short of the target, the bottle moved toward the wall by (target x - base x
+    + 0.02) (UniVTAC's mid-check and fallback, after our second grip); SwingUp's set-down.
+
+    Success (predicate version 3), all at once and for 1 s (dwell_s) in a row, on the base centre against
+    the target (wall - 0.08, 0) on the table: dx > -0.02, |dy| < 0.1, |dz| < 0.002 (UniVTAC's 1 mm, plus
+    our contact's settling), axis . z > 0.99 (UniVTAC's), and, as version 2, released (no robot link) and
+    slower than 2 cm/s. Early stop (UniVTAC's): the bottle still lying (its axis within 8.1 degrees of
+    horizontal; UniVTAC tests the axis against -x, which its own yaw noise can miss) after 60 % of the
+    horizon (UniVTAC's 300 of 500 actions). Version 2 (commit decd6bd) carried a standing bottle from a free
+    start to a random spot at a random wall.
+    """
+    name = "lift_bottle"
+    title = "Lift Bottle"
+    decisive = {"bottle": ("bottle", None), "wall": ("wall", None)}
+    horizon = 150                        # about 1.7x the expert's 83-90 calls
+    predicate_version = "3"
+    predicate_text = ("bottle base within dx > -0.02, |dy| < 0.1, |dz| < 0.002 of the target 8 cm before the wall, "
+                      "axis.z > 0.99, released (no robot link), < 2 cm/s; for 1 s; early stop: still lying at 60 % of the horizon")
+    radius, height, mass = 0.028, 0.13, 0.2
+    wall_face, target_back = 0.60, 0.08
+    grasp_from_base, pitch_deg = 0.11, (-15.0, 0.0)
+    min_dx, max_dy, z_tol = -0.02, 0.1, 0.002
+    lying_sin, lying_after = math.sin(math.radians(8.1)), 0.6
+
+    def build(self, env, rng):
+        wall_x = self.wall_face + 0.01
+        target = np.array([wall_x - self.target_back, 0.0, 0.0])
+        base = np.array([target[0] + rng.uniform(-0.01, 0.01), rng.uniform(-0.05, 0.05), self.radius])
+        yaw = rng.uniform(-math.pi / 18, math.pi / 18)
+        wall = add_box(env, (wall_x, 0.0, 0.06), (0.01, 0.22, 0.06), (0.55, 0.55, 0.6, 1))
+        bottle = self.lay(env, base, yaw, self.radius, self.mass, BOTTLE_RGBA)
+        return dict(bottle=bottle, wall=wall, target=target, held=bottle, yaw=yaw, radius=self.radius)
+
+    def early_stop(self, env):
+        return (env.calls >= self.lying_after * self.horizon
+                and abs(axis_z(env, env.scene["bottle"])[2]) < self.lying_sin)
+
+    def predicate(self, env):
+        d = self.base(env) - env.scene["target"]
+        return bool(d[0] > self.min_dx and abs(d[1]) < self.max_dy and abs(d[2]) < self.z_tol
+                    and axis_z(env, env.scene["bottle"])[2] > self.min_cos and self.stands_alone(env))
+
+    def expert(self, env):
+        yield from self.swing(env)
+        yield from grasp(env, env.scene["bottle"])   # grip again: the bottle hangs from the pads
+        yield from self.finish(env)
+
+    def finish(self, env):
+        """From the second grip on: straighten, set down."""
+        yield from self.straighten(env)
+        yield from self.set_down(env, width=2 * self.radius + 0.02)
+
     def straighten(self, env):
         """UniVTAC's mid-check and fallback: if the bottle is still tilted, pitch the hand 30 degrees about the
         grasp point; if its base is over 1 cm short of the target, move it toward the wall by (target x -
-        base x + 0.02). Ours then lowers it until its base touches the table (UniVTAC's base never left it;
-        with our light grip the bottle swings to hang from the pads)."""
+        base x + 0.02)."""
         s = env.scene
-        b = s["bottle"]
-        if axis_z(env, b)[2] <= self.min_cos:
+        if axis_z(env, s["bottle"])[2] <= self.min_cos:
             ee, eo = env.fk(env.last_action[:7])
             yield from move_to(env, ee, rotate_about(eo, s["lateral"], math.pi / 6), rot_speed=0.5)
         ee, _ = env.fk(env.last_action[:7])
         dx = s["target"][0] - self.base(env)[0]
         if dx > 0.01:
             yield from move_to(env, ee + (dx + 0.02, 0.0, 0.0), speed=0.05)
-        ee, _ = env.fk(env.last_action[:7])
-        yield from move_to(env, ee - (0.0, 0.0, self.base(env)[2] + 0.005), speed=0.02,
-                           until=contact_with(env, b, env.table))
 
 
 # Insertion tasks (UniVTAC Insert HDMI / Hole / Tube). Every fixture is a
@@ -999,77 +1044,82 @@ class InsertTube(InsertionTask):
 
 
 @register
-class LiftCan(Task):
-    """Stand a lying can upright (UniVTAC's Lift Can: diameters 4/5/6 cm at random).
+class LiftCan(SwingUp):
+    """Stand a lying can upright by swinging it up about one end, letting it swing upright between the pads
+    if it still leans.
 
-    The can (height 0.10, 0.12 kg, diameter drawn from {0.04, 0.05, 0.06}) lies on
-    its side at x in [0.42, 0.52], y in [-0.10, 0.10], its axis yawed by
-    [-30, 30] degrees. The expert grasps it across the middle, lifts, turns the
-    hand 90 degrees about the finger axis, sets it down until table contact and
-    lets go.
+    Version 3 (UniVTAC's episode, its envs/lift_can.py): a can of diameter 4, 5 or 6 cm (drawn; height
+    0.10, 0.12 kg: UniVTAC's height is not in its sources) lies on its side along x, its base end at
+    (0.52 + U(+-0.02), U(+-0.05)) (UniVTAC: the can at (0.7 +- 0.02, +-0.05), out of our arm's reach with
+    the hand pitched). SwingUp's pre_move: the grasp point 8.5 cm from the base, 1.5 cm from the top end
+    (UniVTAC's 6.5 cm from its origin), 8 mm under the axis (UniVTAC's), the pitch U(-30, -10) degrees, the
+    gripper open. The demo is the rest, UniVTAC's sequence: SwingUp's swing; if the can still leans
+    (|axis . z| <= 0.95), sim_env.gravity_rotate until it hangs upright; then our second grip and
+    SwingUp's set-down, the gripper opened fully.
 
-    Success (predicate version 2), all at once and for 1 s (dwell_s) in a row:
-      - the can's axis is within 8.1 degrees of vertical (|axis . z| > 0.99),
-      - its lower end is within 5 mm of the table (it stands on the table),
-      - released: no robot link touches it, and it moves slower than 2 cm/s (it stands by itself).
-    Version 1 judged one instant and "released" by the two finger links only.
+    Success (predicate version 3), all at once and for 1 s (dwell_s) in a row: the can's lower end within
+    1 cm of the table (UniVTAC's can z < 0.01), |axis . z| > 0.99 (UniVTAC's), and, as version 2,
+    released (no robot link) and slower than 2 cm/s. Early stops (UniVTAC's): a pad pressed deeper than
+    3 mm (Env.pad_press; UniVTAC's 8 mm lies beyond what our gel slab reads, as on Put Shelf), or the
+    grasp point slid more than 5 cm along the can's axis since the pads first both touched it, with the
+    can upright and in both pads. Version 2 (commit decd6bd) grasped the can across its middle from a free start and
+    turned it with the hand.
     """
     name = "lift_can"
     title = "Lift Can"
     decisive = {"can": ("can", None)}
-    head_camera = dict(eye=(-0.165, 0.505, 0.836), target=(0.433, 0.004, 0.181), fov=25.0)
     cameras = ("cam_high", "cam_wrist")
-    horizon = 150
-    predicate_text = "can axis |a.z| > 0.99, lower end within 5 mm of the table, released (no robot link), < 2 cm/s; for 1 s"
+    horizon = 270                        # about 1.7x the expert's longest (161 calls, gravity_rotate included)
+    predicate_version = "3"
+    predicate_text = ("can's lower end within 1 cm of the table, |axis.z| > 0.99, released (no robot link), < 2 cm/s; "
+                      "for 1 s; early stop: a pad pressed > 3 mm, or a 5 cm slip along the upright can")
     height, mass = 0.10, 0.12
     diameters = (0.04, 0.05, 0.06)
-    z_tol, min_cos, max_speed = 0.005, 0.99, 0.02
-    max_place_x = 0.45                                # IK reach of the horizontal hand at can height
+    grasp_from_base, grasp_below_axis, pitch_deg = 0.085, 0.008, (-30.0, -10.0)
+    grip_n = 2.0
+    z_tol, lean_cos = 0.01, 0.95
+    hang_deg = 20.0                      # gravity_rotate stops once the can is still this near upright: held 8 mm
+                                         # under its axis, it hangs 13-19 degrees off vertical
+    early_press, early_slip = 0.003, 0.05
 
     def build(self, env, rng):
         radius = float(rng.choice(self.diameters)) / 2
-        psi = rng.uniform(-math.pi / 6, math.pi / 6)
-        xy = (rng.uniform(0.42, 0.52), rng.uniform(-0.10, 0.10))
-        # rolling friction: a frictionless lying cylinder in pybullet drifts into a roll on its own
-        can = add_cylinder(env, (*xy, radius), radius, self.height, (0.85, 0.25, 0.2, 1), self.mass,
-                           orn=quat((0.0, math.pi / 2, psi)), rolling_friction=0.002)
-        return dict(can=can, radius=radius, psi=psi)
+        base = np.array([0.52 + rng.uniform(-0.02, 0.02), rng.uniform(-0.05, 0.05), radius])
+        can = self.lay(env, base, 0.0, radius, self.mass, (0.85, 0.25, 0.2, 1))
+        return dict(can=can, held=can, radius=radius, yaw=0.0, grip_at=None)
+
+    def grip_along(self, env) -> float:
+        """The hand's grasp point along the can's axis from its base (m)."""
+        ee, _ = env.link_pose()
+        return float((ee - self.base(env)) @ axis_z(env, env.scene["can"]))
+
+    def track(self, env):
+        s = env.scene
+        if s["grip_at"] is None and len(env.finger_contacts(s["can"])) == 2:
+            s["grip_at"] = self.grip_along(env)
+
+    def early_stop(self, env):
+        s = env.scene
+        slipped = (s["grip_at"] is not None and self.upright(env) and len(env.finger_contacts(s["can"])) == 2
+                   and abs(self.grip_along(env) - s["grip_at"]) > self.early_slip)
+        return slipped or env.pad_press() > self.early_press
 
     def predicate(self, env):
         can = env.scene["can"]
-        pos, _ = env.body_pose(can)
-        a = axis_z(env, can)
-        return bool(abs(a[2]) > self.min_cos
-                    and abs(pos[2] - self.height / 2) < self.z_tol
-                    and env.released(can)
-                    and env.body_speed(can) < self.max_speed)
+        lowest = min(point_in_world(env, can, (0.0, 0.0, side * self.height / 2))[2] for side in (-1, 1))
+        return bool(lowest < self.z_tol and self.upright(env) and self.stands_alone(env))
 
     def expert(self, env):
-        s = env.scene
-        can, r, psi = s["can"], s["radius"], s["psi"]
-        pos, _ = env.body_pose(can)
-        grasp_z = max(r - 0.008, 0.012)               # fingertips 11 mm below the target stay off the table
-        down = top_down(psi)                          # fingers close across the can's axis
-        gx, gy = grasp_xy(pos, psi, self.grasp_offset)
-        yield from move_to(env, (gx, gy, grasp_z + 0.10), down, width=PANDA_MAX_WIDTH)
-        yield from move_to(env, (gx, gy, grasp_z), speed=0.08)
-        yield from grasp(env, can)
-        yield from lift(env, 0.12 - grasp_z)
-        closing = np.array([-math.sin(psi), math.cos(psi), 0.0])
-        # hand horizontal, pointing back at the robot (the forward-pointing branch needs joint 6
-        # beyond its limit this low); the can's axis turns vertical
-        upright = rotate_about(down, closing, math.pi / 2)
-        held = np.array([min(gx, self.max_place_x), gy, 0.12])
-        yield from move_to(env, held, speed=0.08)
-        yield from move_to(env, held, upright, rot_speed=1.0)
-        yield from move_to(env, (held[0], held[1], self.height / 2 + 0.006), speed=0.08)
-        yield from move_to(env, (held[0], held[1], self.height / 2 - 0.01), speed=0.02,
-                           until=contact_with(env, can, env.table))
-        yield from release(env, calls=4)
-        # straight up until the open fingers clear the can's top: backing off along the hand would
-        # extend the arm past its reach at this height (IK then jumps branch and the arm sweeps the can)
-        yield from lift(env, 0.08, speed=0.08)
-        yield from hold_still(env)
+        can = env.scene["can"]
+        yield from self.swing(env)
+        if abs(axis_z(env, can)[2]) <= self.lean_cos:
+            yield from gravity_rotate(env, can, near_deg=self.hang_deg)
+        yield from grasp(env, can)                     # grip again: the can hangs from the pads
+        yield from self.finish(env)
+
+    def finish(self, env):
+        """From the second grip on: set down, the gripper opened fully (UniVTAC's)."""
+        yield from self.set_down(env, width=PANDA_MAX_WIDTH)
 
 
 if __name__ == "__main__":

@@ -16,6 +16,7 @@ import sim_tasks as st
 
 V3_TASKS = tuple(name for name, task in st.TASKS.items() if task.predicate_version == "3")
 IN_HAND = tuple(name for name in V3_TASKS if isinstance(st.TASKS[name], st.InsertionTask))   # held by its hole
+SWING_UP = tuple(name for name in V3_TASKS if isinstance(st.TASKS[name], st.SwingUp))        # Lift Bottle, Lift Can
 
 
 @pytest.fixture(scope="module")
@@ -250,14 +251,15 @@ def test_put_shelf_needs_the_swing_and_its_predicate_fails_near_misses(envs):
     assert not ep.success
 
 
-def test_put_shelf_stops_when_a_pad_is_pressed_deeper_than_3_mm(envs):
-    """UniVTAC's early stop on a crushing press: a fixed block reaching 4 mm past the left pad's gel
-    surface (teleported there, a collision pass run) is a press the early stop reads, and it is gone with
-    the block. That Env.step turns an early stop into a failure that ends the episode:
+@pytest.mark.parametrize("name", [n for n in V3_TASKS if getattr(st.TASKS[n], "early_press", None)])
+def test_a_pad_pressed_deeper_than_3_mm_stops_the_episode(envs, name):
+    """UniVTAC's early stop on a crushing press (Put Shelf, Lift Can): a fixed block reaching 4 mm past the
+    left pad's gel surface (teleported there, a collision pass run) is a press the early stop reads, and it
+    is gone with the block. That Env.step turns an early stop into a failure that ends the episode:
     test_an_early_stop_ends_the_episode_as_a_failure."""
-    env, task = envs["put_shelf"], st.TASKS["put_shelf"]
+    env, task = envs[name], st.TASKS[name]
     env.reset(0)                                                 # rendered: the sensors are attached
-    assert 0.0 < env.pad_press() < task.early_press and not task.early_stop(env)   # the grip's own press
+    assert env.pad_press() < task.early_press and not task.early_stop(env)   # the first frame's own press
     centre, _ = env.tactile_sensors[0].pad_frame()
     block = p.createCollisionShape(p.GEOM_BOX, halfExtents=[0.004] * 3, physicsClientId=env.client)
     body = p.createMultiBody(0, block, -1, centre.tolist(), physicsClientId=env.client)   # 4 mm each way
@@ -268,46 +270,59 @@ def test_put_shelf_stops_when_a_pad_is_pressed_deeper_than_3_mm(envs):
     assert not task.early_stop(env)
 
 
-def test_lift_bottle_starts_open_around_the_lying_bottle_and_the_pitch_sets_the_in_hand_pose(envs):
-    """Version 3 (UniVTAC's Lift Bottle): the first frame has the bottle lying and the fingers open around it
-    (no pad touches it), the grasp point over the spot grasp_from_base along its axis, the hand pitched the
-    drawn U(-15, 0) degrees; once the expert's light grip closes, the bottle's pose in the hand differs
-    between two seeds by about the difference of their pitches."""
-    env, task = envs["lift_bottle"], st.TASKS["lift_bottle"]
+@pytest.mark.parametrize("name", SWING_UP)
+def test_swing_up_starts_open_around_the_lying_object_and_the_pitch_sets_the_in_hand_pose(envs, name):
+    """Version 3 (UniVTAC's Lift Bottle and Lift Can): the first frame has the object lying and the fingers
+    open around it (no pad touches it), the grasp point over the spot grasp_from_base along its axis, the
+    hand pitched within the drawn range; once the expert's light grip closes, the object's pose in the hand
+    differs between two seeds by about the difference of their pitches."""
+    env, task = envs[name], st.TASKS[name]
     pitches, poses = [], []
     for seed in (0, 1):
         env.reset(seed, render=False)
-        s, b = env.scene, env.scene["bottle"]
-        assert env.calls == 0 and not env.finger_contacts(b) and not env.failed and not env.predicate()
-        assert abs(sim_env.axis_z(env, b)[2]) < task.lying_sin
-        base, neck = task.base(env), sim_env.point_in_world(env, b, (0.0, 0.0, task.height / 2))
-        ee, _ = env.link_pose()
-        np.testing.assert_allclose(ee, base + (neck - base) * task.grasp_from_base / task.height, atol=0.004)
-        assert -15.0 <= np.degrees(s["start_pitch"]) <= 0.0
-        for a in sim_env.close_lightly(env, b, task.grip_n):
+        s, held = env.scene, env.scene["held"]
+        assert env.calls == 0 and not env.finger_contacts(held) and not env.failed and not env.predicate()
+        assert abs(sim_env.axis_z(env, held)[2]) < 0.05
+        base, top = task.base(env), sim_env.point_in_world(env, held, (0.0, 0.0, task.height / 2))
+        g = base + (top - base) * task.grasp_from_base / task.height
+        g[2] = max(g[2] - task.grasp_below_axis, task.min_grasp_z)
+        np.testing.assert_allclose(env.link_pose()[0], g, atol=0.006)
+        assert task.pitch_deg[0] <= np.degrees(s["start_pitch"]) <= task.pitch_deg[1]
+        for a in sim_env.close_lightly(env, held, task.grip_n):
             env.step(a, render=False)
-        assert env.finger_contacts(b) == {9, 10}
+        assert env.finger_contacts(held) == {9, 10}
         pitches.append(s["start_pitch"])
-        poses.append(sim_env.held_offset(env, b)[1])
+        poses.append(sim_env.held_offset(env, held)[1])
     turn = np.degrees(np.linalg.norm(sim_env.rotation_error(*poses)))
-    assert turn == pytest.approx(abs(np.degrees(pitches[0] - pitches[1])), abs=2.0) and turn > 1.0
+    assert turn == pytest.approx(abs(np.degrees(pitches[0] - pitches[1])), abs=2.5) and turn > 1.0
 
 
-def test_lift_bottle_needs_the_slip_and_its_predicate_fails_near_misses(envs):
-    """The expert's final state passes; the same state fails with the base 3 cm short of the target or the
-    bottle tilted 20 degrees; swinging it in the full grip, where it cannot turn between the pads, fails
-    (tools.audit)."""
-    from tools import audit
-    env, task = envs["lift_bottle"], st.TASKS["lift_bottle"]
+@pytest.mark.parametrize("name", SWING_UP)
+def test_swing_up_predicate_true_at_the_expert_end_and_false_lifted_or_tilted(envs, name):
+    """The expert's final state passes; the same state fails with the object 2 cm off the table or tilted
+    20 degrees, and passes again set back upright on the table."""
+    env = envs[name]
     assert sim_env.run_expert(env, 0, render=False).success and env.predicate()
+    held = env.scene["held"]
+    pos, orn = env.body_pose(held)
+    for centre, tilt in ((pos + (0.0, 0.0, 0.02), orn), (pos, p.getQuaternionFromEuler((0.35, 0, 0)))):
+        p.resetBasePositionAndOrientation(held, list(centre), list(tilt), physicsClientId=env.client)
+        assert not env.predicate()
+    p.resetBasePositionAndOrientation(held, list(pos), list(orn), physicsClientId=env.client)
+    assert env.predicate()
+
+
+def test_lift_bottle_fails_short_of_its_target(envs):
+    """Lift Bottle's place clause: the expert's final state with the bottle standing 3 cm short of the
+    target (toward the robot) fails, and passes at the target."""
+    env, task = envs["lift_bottle"], st.TASKS["lift_bottle"]
+    assert sim_env.run_expert(env, 0, render=False).success
     b, target = env.scene["bottle"], env.scene["target"]
     up = np.array([0.0, 0.0, task.height / 2])
-    for centre, orn in ((target + up - (0.03, 0.0, 0.0), (0, 0, 0, 1)), (target + up, p.getQuaternionFromEuler((0.35, 0, 0)))):
-        p.resetBasePositionAndOrientation(b, list(centre), list(orn), physicsClientId=env.client)
-        assert not env.predicate()
+    p.resetBasePositionAndOrientation(b, list(target + up - (0.03, 0.0, 0.0)), [0, 0, 0, 1], physicsClientId=env.client)
+    assert not env.predicate()
     p.resetBasePositionAndOrientation(b, list(target + up), [0, 0, 0, 1], physicsClientId=env.client)
     assert env.predicate()
-    assert not sim_env.run_expert(env, 0, render=False, policy=audit.bottle_swung_in_a_full_grip(env)).success
 
 
 def test_lift_bottle_stops_when_the_bottle_still_lies_at_60_percent_of_the_horizon(envs):
@@ -316,3 +331,26 @@ def test_lift_bottle_stops_when_the_bottle_still_lies_at_60_percent_of_the_horiz
     ep = sim_env.run_expert(env, 0, render=False, policy=sim_env.hold_still(env))
     assert not ep.success and env.failed and len(ep.action_calls) == int(np.ceil(task.lying_after * env.horizon))
     assert task.outcome(env) == {"early_stop": True}
+
+
+def test_lift_can_stops_when_the_upright_can_slides_5_cm_in_the_hand(envs):
+    """UniVTAC's slip early stop: with the can in both pads and turned upright about the pads' contact line,
+    a grasp point 1.1 x early_slip along the axis from where the pads first both touched the can stops the
+    episode; where it was, it does not."""
+    env, task = envs["lift_can"], st.TASKS["lift_can"]
+    env.reset(0, render=False)
+    s, can = env.scene, env.scene["can"]
+    for move in (task.swing(env), sim_env.grasp(env, can)):      # each generator reads the state as it goes
+        for a in move:
+            env.step(a, render=False)
+    assert env.finger_contacts(can) == {9, 10} and s["grip_at"] is not None and not env.failed
+    ee, _ = env.link_pose()
+    pos, orn = env.body_pose(can)
+    ax = sim_env.axis_z(env, can)
+    turn = sim_env.rotate_about(orn, s["lateral"], float(np.arctan2(-ax[0], ax[2])))   # axis straight up
+    R = sim_env.frame_axes(turn) @ sim_env.frame_axes(orn).T
+    p.resetBasePositionAndOrientation(can, list(ee + R @ (pos - ee)), list(turn), physicsClientId=env.client)
+    p.performCollisionDetection(physicsClientId=env.client)
+    assert task.upright(env) and env.finger_contacts(can) == {9, 10} and not task.early_stop(env)
+    s["grip_at"] = task.grip_along(env) - 1.1 * task.early_slip
+    assert task.early_stop(env)

@@ -52,29 +52,24 @@ def key_jiggled_out(env):
     yield from sim_env.hold_still(env)
 
 
-def bottle_swung_in_a_full_grip(env):
-    """Lift Bottle v3 without the controlled slip: the expert's swing, regrip and set-down, but the bottle
-    held in the full 20 N grip from the start (it can only turn with the hand)."""
-    task, b = env.task, env.scene["bottle"]
-    yield from sim_env.grasp(env, b)
+def swung_in_a_full_grip(env):
+    """Lift Bottle / Lift Can v3 without the controlled slip: the expert's swing and what follows its second
+    grip, but the object held in the full 20 N grip from the start (it can only turn with the hand)."""
+    task, held = env.task, env.scene["held"]
+    yield from sim_env.grasp(env, held)
     yield from task.gripper_rotate(env)
-    yield from task.straighten(env)
-    yield from sim_env.release(env, width=2 * task.radius + 0.02, calls=4)
-    yield from sim_env.lift(env, 0.05)
-    yield from sim_env.hold_still(env)
+    yield from task.finish(env)
 
 
-def bottle_lifted_by_the_neck(env):
-    """Lift Bottle v3 without the swing: the light grip, then straight up, so the bottle hangs from the pads;
-    then the expert's set-down. The same slip between the pads, reached without gripper_rotate."""
-    task, b = env.task, env.scene["bottle"]
-    yield from sim_env.close_lightly(env, b, task.grip_n)
-    yield from sim_env.with_grip_force(env, b, task.grip_n, sim_env.lift(env, 0.10, speed=task.swing_speed))
-    yield from sim_env.grasp(env, b)
-    yield from task.straighten(env)
-    yield from sim_env.release(env, width=2 * task.radius + 0.02, calls=4)
-    yield from sim_env.lift(env, 0.05)
-    yield from sim_env.hold_still(env)
+def lifted_by_the_top(env):
+    """Lift Bottle / Lift Can v3 without the swing: the light grip, then straight up, so the object hangs
+    from the pads; then what follows the expert's second grip. The same slip, reached without
+    gripper_rotate."""
+    task, held = env.task, env.scene["held"]
+    yield from sim_env.close_lightly(env, held, task.grip_n)
+    yield from sim_env.with_grip_force(env, held, task.grip_n, sim_env.lift(env, 0.10, speed=task.swing_speed))
+    yield from sim_env.grasp(env, held)
+    yield from task.finish(env)
 
 
 def bottle_placed_tilted(env):
@@ -170,7 +165,8 @@ def calls_after_release(action_calls) -> int | None:
 SHORTCUTS = {
     "put_shelf": {"place tilted, without the swing": bottle_placed_tilted},
     "pull_out_key": {"pull without turning": key_pulled_without_turning, "pull while jiggling": key_jiggled_out},
-    "lift_bottle": {"swing in a full grip (no slip)": bottle_swung_in_a_full_grip},
+    "lift_bottle": {"swing in a full grip (no slip)": swung_in_a_full_grip},
+    "lift_can": {"swing in a full grip (no slip)": swung_in_a_full_grip},
     "insert_hdmi": {"drop the plug at the hover point": plug_dropped_from_the_hover_point},
     "insert_hole": {"push down without tilting": peg_pushed_down_upright},
 }
@@ -190,7 +186,8 @@ UNAIMED = {
 # should be), but a policy could succeed without the demos' contact skill. Counted and reported, not failed.
 OTHER_ROUTES = {
     "put_shelf": {"place without pitching": bottle_placed_unpitched},
-    "lift_bottle": {"lift by the neck, no swing": bottle_lifted_by_the_neck},
+    "lift_bottle": {"lift by the top end, no swing": lifted_by_the_top},
+    "lift_can": {"lift by the top end, no swing": lifted_by_the_top},
 }
 
 

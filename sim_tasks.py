@@ -499,7 +499,9 @@ class SwingUp(Task):
     min_cos, max_speed = 0.99, 0.02
 
     def lay(self, env, base, yaw: float, radius: float, mass: float, rgba) -> int:
-        """The lying cylinder, its base centre at `base`, its axis (base -> top) yawed `yaw` from -x."""
+        """The lying cylinder, its base centre at `base`, its axis (base -> top) yawed `yaw` from -x. Its
+        scene's 'fixture' is the table: whether it touches it (stands, or hangs from the pads) is the contact
+        state tools.touch_signal probes."""
         for link in PANDA_FINGER_JOINTS:
             p.changeDynamics(env.robot, link, spinningFriction=self.pad_spinning_friction, physicsClientId=env.client)
         axis = np.array([-math.cos(yaw), -math.sin(yaw), 0.0])          # toward the robot
@@ -605,7 +607,8 @@ class LiftBottle(SwingUp):
         yaw = rng.uniform(-math.pi / 18, math.pi / 18)
         wall = add_box(env, (wall_x, 0.0, 0.06), (0.01, 0.22, 0.06), (0.55, 0.55, 0.6, 1))
         bottle = self.lay(env, base, yaw, self.radius, self.mass, BOTTLE_RGBA)
-        return dict(bottle=bottle, wall=wall, target=target, held=bottle, yaw=yaw, radius=self.radius)
+        return dict(bottle=bottle, wall=wall, target=target, held=bottle, fixture=env.table, yaw=yaw,
+                    radius=self.radius)
 
     def early_stop(self, env):
         return (env.calls >= self.lying_after * self.horizon
@@ -1086,7 +1089,7 @@ class LiftCan(SwingUp):
         radius = float(rng.choice(self.diameters)) / 2
         base = np.array([0.52 + rng.uniform(-0.02, 0.02), rng.uniform(-0.05, 0.05), radius])
         can = self.lay(env, base, 0.0, radius, self.mass, (0.85, 0.25, 0.2, 1))
-        return dict(can=can, held=can, radius=radius, yaw=0.0, grip_at=None)
+        return dict(can=can, held=can, fixture=env.table, radius=radius, yaw=0.0, grip_at=None)
 
     def grip_along(self, env) -> float:
         """The hand's grasp point along the can's axis from its base (m)."""

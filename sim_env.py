@@ -744,6 +744,13 @@ def lift(env: Env, dz: float, speed: float = 0.10) -> Iterator[np.ndarray]:
     yield from move_to(env, pos + np.array([0.0, 0.0, dz]), speed=speed)
 
 
+def set_pad_spinning_friction(env: Env, value: float) -> None:
+    """Both finger pads' torsional friction (pybullet's spinningFriction, m). The Panda URDF's 0.1 m lets
+    nothing turn between the pads; the in-hand pivot tasks lower it (reports/tasks/README.md)."""
+    for link in PANDA_FINGER_JOINTS:
+        p.changeDynamics(env.robot, link, spinningFriction=value, physicsClientId=env.client)
+
+
 def grip_force(env: Env, body: int) -> float:
     """The weaker finger's total normal force on `body` (N): what the grip can carry by friction."""
     return min(sum(pt[9] for pt in p.getContactPoints(env.robot, body, link, -1, physicsClientId=env.client))

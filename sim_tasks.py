@@ -14,11 +14,11 @@ from typing import Iterator
 import numpy as np
 import pybullet as p
 
-from sim_env import (PANDA_FINGER_JOINTS, PANDA_MAX_WIDTH, Env, SimConfig, Task, add_box, add_compound,
-                     add_cylinder, add_hole, aligned_orn, axis_z, box_urdf_link, cached_text_file,
-                     close_lightly, contact_with, frame_axes, grasp, grasp_pose_for, grasp_xy, gravity_rotate, held_offset, hold,
-                     hold_still, lift, line, move_to, point_in_world, pressing, quat, release, rotate_about,
-                     servo_held, tilt_deg, top_down, with_grip_force)
+from sim_env import (PANDA_MAX_WIDTH, Env, SimConfig, Task, add_box, add_compound, add_cylinder, add_hole,
+                     aligned_orn, axis_z, box_urdf_link, cached_text_file, close_lightly, contact_with, frame_axes,
+                     grasp, grasp_pose_for, grasp_xy, gravity_rotate, held_offset, hold, hold_still, lift, line,
+                     move_to, point_in_world, pressing, quat, release, rotate_about, servo_held,
+                     set_pad_spinning_friction, tilt_deg, top_down, with_grip_force)
 
 # ----------------------------------------------------------------------------- task registry
 
@@ -142,8 +142,7 @@ class PutShelf(Shelf):
     settle_calls = 3
 
     def build(self, env, rng):
-        for link in PANDA_FINGER_JOINTS:
-            p.changeDynamics(env.robot, link, spinningFriction=self.pad_spinning_friction, physicsClientId=env.client)
+        set_pad_spinning_friction(env, self.pad_spinning_friction)
         xs, start = 0.48 + rng.uniform(-0.05, 0.05), (0.33, rng.uniform(-0.03, 0.03))
         w = self.inner_half
         board = self.add_shelf(env, xs, 0.0, w + 0.01, [side * (w + 0.005) for side in (-1, 1)])
@@ -502,8 +501,7 @@ class SwingUp(Task):
         """The lying cylinder, its base centre at `base`, its axis (base -> top) yawed `yaw` from -x. Its
         scene's 'fixture' is the table: whether it touches it (stands, or hangs from the pads) is the contact
         state tools.touch_signal probes."""
-        for link in PANDA_FINGER_JOINTS:
-            p.changeDynamics(env.robot, link, spinningFriction=self.pad_spinning_friction, physicsClientId=env.client)
+        set_pad_spinning_friction(env, self.pad_spinning_friction)
         axis = np.array([-math.cos(yaw), -math.sin(yaw), 0.0])          # toward the robot
         # the local z axis along `axis`; rolling friction: a lying cylinder drifts into a roll otherwise
         return add_cylinder(env, np.asarray(base) + axis * self.height / 2, radius, self.height, rgba, mass,
@@ -529,6 +527,11 @@ class SwingUp(Task):
         yield from move_to(env, g, hand, speed=0.1)
         yield from hold(env, 3)
         s["start_pitch"], s["lateral"] = pitch, lateral
+
+    def lowest_end(self, env) -> float:
+        """Height (m) of the lower of the object's two end centres."""
+        held = env.scene["held"]
+        return min(point_in_world(env, held, (0.0, 0.0, side * self.height / 2))[2] for side in (-1, 1))
 
     def upright(self, env) -> bool:
         return abs(axis_z(env, env.scene["held"])[2]) > self.min_cos
@@ -557,9 +560,9 @@ class SwingUp(Task):
     def set_down(self, env, width: float):
         """Lower the hanging object until it touches the table, open to `width`, lift the hand away."""
         held = env.scene["held"]
-        lowest = min(point_in_world(env, held, (0.0, 0.0, side * self.height / 2))[2] for side in (-1, 1))
         ee, _ = env.fk(env.last_action[:7])
-        yield from move_to(env, ee - (0.0, 0.0, lowest + 0.005), speed=0.02, until=contact_with(env, held, env.table))
+        yield from move_to(env, ee - (0.0, 0.0, self.lowest_end(env) + 0.005), speed=0.02,
+                           until=contact_with(env, held, env.table))
         yield from release(env, width=width, calls=4)
         yield from lift(env, 0.05)
         yield from hold_still(env)
@@ -1108,9 +1111,7 @@ class LiftCan(SwingUp):
         return slipped or env.pad_press() > self.early_press
 
     def predicate(self, env):
-        can = env.scene["can"]
-        lowest = min(point_in_world(env, can, (0.0, 0.0, side * self.height / 2))[2] for side in (-1, 1))
-        return bool(lowest < self.z_tol and self.upright(env) and self.stands_alone(env))
+        return bool(self.lowest_end(env) < self.z_tol and self.upright(env) and self.stands_alone(env))
 
     def expert(self, env):
         can = env.scene["can"]

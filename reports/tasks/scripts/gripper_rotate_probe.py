@@ -13,7 +13,7 @@ bottle's tilt from vertical and its base height after the swing (upright on the 
 The table in ../README.md was measured at commit 2156ba1, when Lift Bottle was version 2 (the script stages
 its own lying bottle and only reuses the task's wall). Its grip is grasp()'s full 20 N; the light,
 force-servoed grip with which Lift Bottle version 3 swings the bottle upright is measured by
-`lift_bottle_swing.py`.
+`swing_up.py`.
 """
 from __future__ import annotations
 

@@ -136,6 +136,8 @@ class Tally:
     donors: dict[tuple[str, str], dict[int, int]] = field(default_factory=dict)  # -> episode -> camera demo,
                                                                   # where another episode's (visual-mismatch)
     sources: dict[str, dict] = field(default_factory=dict)      # a consolidated folder: task -> its draw
+    reruns: dict[tuple[str, str], tuple[tuple[str, ...], dict[int, bool]]] = field(default_factory=dict)
+                                                                  # -> (digests, outcomes) of `rerun_path`
 
     @property
     def checkpoints(self) -> set[str]:
@@ -189,6 +191,7 @@ def tasks_text(n: int) -> str:
 
 
 SOURCES = "sources.json"   # in a consolidated folder: {task: {"folder": draw folder, "machine": its CPU}}
+RERUNS = "reruns"           # in a task folder: reruns of a condition from another file of its checkpoint
 
 
 def read_sources(results_dir: str) -> dict[str, dict] | None:
@@ -211,10 +214,43 @@ def tally_sources(results_dir: str, sources: dict[str, dict]) -> Tally:
     for task, source in sources.items():
         part = tally(source["folder"], [task])
         for name in ("counts", "outcomes", "predicates", "horizons", "mapping", "placements", "file_checkpoints",
-                     "donors"):
+                     "donors", "reruns"):
             getattr(out, name).update(getattr(part, name))
         out.files += part.files
     return out
+
+
+def rerun_path(results_dir: str, task: str, condition: str) -> str:
+    """`<task>/reruns/<condition>.jsonl`: the condition rerun from the checkpoint file that a condition of its own
+    policy (touch-blind, a provider) was run from, where the condition's own records name another file of the
+    same weights (retrained bit for bit on another machine): `base_outcomes` pairs the two."""
+    return os.path.join(results_dir, task, RERUNS, f"{condition}.jsonl")
+
+
+def checked_records(out: "Tally", path: str, task: str, condition: str) -> dict[int, dict]:
+    """A results file's records (none if absent), refused unless they share the task's reset seeds, predicate and
+    horizon with every file read before (Sec. IV-B): otherwise the cells of one row are not comparable."""
+    if not os.path.isfile(path):
+        return {}
+    records = read_results(path)
+    for episode, record in records.items():
+        seed = out.mapping.setdefault(task, {}).setdefault(episode, int(record["seed"]))
+        if seed != int(record["seed"]):
+            raise ValueError(f"{path}: episode {episode} ran from reset seed {record['seed']} but another "
+                             f"condition of {task} used {seed}; rerun it with the task's manifest mapping")
+        if record["condition"] != condition:
+            raise ValueError(f"{path}: episode {episode} is a rollout of condition {record['condition']!r}, "
+                             f"not {condition!r}; the file was edited or moved: delete that line")
+        predicate = out.predicates.setdefault(task, str(record["predicate_version"]))
+        if predicate != str(record["predicate_version"]):
+            raise ValueError(f"{path}: episode {episode} was judged by predicate "
+                             f"{record['predicate_version']!r}, other {task} results by {predicate!r}; "
+                             "rerun the outdated condition")
+        horizon = out.horizons.setdefault(task, int(record["horizon"]))
+        if horizon != int(record["horizon"]):
+            raise ValueError(f"{path}: episode {episode} ran with a horizon of {record['horizon']} policy "
+                             f"calls, other {task} results with {horizon}; rerun it with the same --max-calls")
+    return records
 
 
 def tally(results_dir: str, tasks: Sequence[str] = tuple(TASK_NAMES)) -> Tally:
@@ -228,29 +264,9 @@ def tally(results_dir: str, tasks: Sequence[str] = tuple(TASK_NAMES)) -> Tally:
     out = Tally()
     for task in tasks:
         for condition in ALL_CONDITIONS:
-            path = results_path(results_dir, task, condition)
-            if not os.path.isfile(path):
-                continue
-            records = read_results(path)
+            records = checked_records(out, results_path(results_dir, task, condition), task, condition)
             if not records:
                 continue
-            for episode, record in records.items():
-                seed = out.mapping.setdefault(task, {}).setdefault(episode, int(record["seed"]))
-                if seed != int(record["seed"]):
-                    raise ValueError(f"{path}: episode {episode} ran from reset seed {record['seed']} but another "
-                                     f"condition of {task} used {seed}; rerun it with the task's manifest mapping")
-                if record["condition"] != condition:
-                    raise ValueError(f"{path}: episode {episode} is a rollout of condition {record['condition']!r}, "
-                                     f"not {condition!r}; the file was edited or moved: delete that line")
-                predicate = out.predicates.setdefault(task, str(record["predicate_version"]))
-                if predicate != str(record["predicate_version"]):
-                    raise ValueError(f"{path}: episode {episode} was judged by predicate "
-                                     f"{record['predicate_version']!r}, other {task} results by {predicate!r}; "
-                                     "rerun the outdated condition")
-                horizon = out.horizons.setdefault(task, int(record["horizon"]))
-                if horizon != int(record["horizon"]):
-                    raise ValueError(f"{path}: episode {episode} ran with a horizon of {record['horizon']} policy "
-                                     f"calls, other {task} results with {horizon}; rerun it with the same --max-calls")
             out.outcomes[task, condition] = {e: bool(r["success"]) for e, r in records.items()}
             out.file_checkpoints[task, condition] = tuple(sorted({str(r["checkpoint"]) for r in records.values()}))
             if all("goal" in (r.get("outcome") or {}) for r in records.values()):   # a positive control's
@@ -259,7 +275,11 @@ def tally(results_dir: str, tasks: Sequence[str] = tuple(TASK_NAMES)) -> Tally:
             if any(d != e for e, d in donors.items()):
                 out.donors[task, condition] = donors
             out.counts[task, condition] = (sum(out.outcomes[task, condition].values()), len(records))
-            out.files.append(path)
+            out.files.append(results_path(results_dir, task, condition))
+            rerun = checked_records(out, rerun_path(results_dir, task, condition), task, condition)
+            if rerun:
+                out.reruns[task, condition] = (tuple(sorted({str(r["checkpoint"]) for r in rerun.values()})),
+                                               {e: bool(r["success"]) for e, r in rerun.items()})
     if not out.counts:
         raise FileNotFoundError(f"{results_dir}: no results/<task>/<condition>.jsonl files; run "
                                 "`python evaluate.py --task TASK` first or point --results at them")
@@ -403,29 +423,46 @@ EXTRA_PAIRS = (tuple((c, split_condition(c)[0]) for c in PROVIDER_CONDITIONS + T
                + ((VISION, "act"),))
 
 
+def base_outcomes(t: Tally, task: str, a: str, b: str) -> tuple[dict[int, bool] | None, str]:
+    """B's outcomes to pair with A's on `task` (None where either never ran) and where they come from: "" (B's
+    records), RERUNS (B's rerun from A's checkpoint file) or "other" (B's records, of another file than A's).
+
+    A condition against its own base (a provider, touch-blind) compares one policy under two conditions. Where
+    B's records name another file (B trained on one machine, A run from a bit-identical retrain on another),
+    B's rerun from A's file (`rerun_path`) is what A pairs with; without one the pair is flagged."""
+    if (task, a) not in t.outcomes or (task, b) not in t.outcomes:
+        return None, ""
+    if split_condition(a)[0] != b or t.file_checkpoints[task, a] == t.file_checkpoints[task, b]:
+        return t.outcomes[task, b], ""
+    digests, rerun = t.reruns.get((task, b), ((), {}))
+    if digests == t.file_checkpoints[task, a]:
+        return rerun, RERUNS
+    return t.outcomes[task, b], "other"
+
+
 def pairs_table(t: Tally, results_dir: str, pairs=PAIRS + EXTRA_PAIRS) -> Table:
     """Paired differences over shared episodes, per task and pooled over tasks, with exact McNemar p."""
-    rows, retrained = [], False
+    rows, sources = [], set()
     for a, b in pairs:
-        per_task = [paired(t.outcomes[task, a], t.outcomes[task, b])
-                    if (task, a) in t.outcomes and (task, b) in t.outcomes else None for task in t.tasks]
+        bases = [base_outcomes(t, task, a, b) for task in t.tasks]
+        per_task = [paired(t.outcomes[task, a], base) if base is not None else None
+                    for task, (base, _) in zip(t.tasks, bases)]
         present = [d for d in per_task if d is not None]
         if not present and (a, b) not in PAIRS:
             continue                                   # EXTRA_PAIRS appear once they have rollouts
         pooled = sum(present[1:], present[0]) if present else None
-        # a condition against its own base (a provider, touch-blind) means one checkpoint: flag two files' digests
-        marks = [" †" if d is not None and split_condition(a)[0] == b
-                 and t.file_checkpoints.get((task, a)) != t.file_checkpoints.get((task, b)) else ""
-                 for task, d in zip(t.tasks, per_task)]
-        retrained = retrained or any(marks)
+        marks = [" †" if source == "other" else "" for _, source in bases]
+        sources |= {source for _, source in bases}
         rows.append((f"{condition_label(a)} vs {condition_label(b)}",
                      [(paired_text(d) + m, "") for d, m in zip((*per_task, pooled), (*marks, ""))]))
     caption = ("Paired differences, A minus B, in points of success rate over the episodes both ran (same reset "
                "seeds); in brackets the episodes only A : only B succeeded and the exact two-sided McNemar p. "
                "Pooled: discordant episodes summed over tasks. Measured by this project in pybullet."
+               + (f" Where B's own records name another checkpoint file than A's, A is paired with B rerun from "
+                  f"A's file (`<task>/{RERUNS}/`)." if RERUNS in sources else "")
                + (" † A's and B's records name different checkpoint files (B's retrained or saved under other "
                   "code): one policy only if the two hold the same weights, which these records do not show."
-                  if retrained else ""))
+                  if "other" in sources else ""))
     return Table(["A vs B", *(TITLES[task] for task in t.tasks), "Pooled"], rows, [], caption,
                  t.footer(results_dir))
 

@@ -310,6 +310,28 @@ def test_a_pair_of_one_condition_across_two_checkpoint_files_is_flagged(tmp_path
     assert "†" not in report.pairs_table(tally(str(tmp_path), ["put_shelf"]), str(tmp_path)).caption
 
 
+def test_a_rerun_from_the_blind_checkpoint_backs_the_pair(tmp_path):
+    """B rerun from A's checkpoint file (<task>/reruns/B.jsonl) is what A pairs with: no dagger, the rerun's
+    outcomes; a rerun of a third file leaves the dagger; a rerun from other reset seeds is refused."""
+    write_results(tmp_path, "lift_can", "act", [True, False, False], checkpoint="bbb")
+    write_results(tmp_path, "lift_can", "act@touch-blind", [True, True, False], checkpoint="ccc")
+    rerun = os.path.join(str(tmp_path), "lift_can", report.RERUNS)
+    write_results(rerun, "", "act", [True, False, True], checkpoint="ddd")
+    table = report.pairs_table(tally(str(tmp_path)), str(tmp_path))
+    assert dict(table.rows)["UniVTAC-ACT* (touch-blind) vs UniVTAC-ACT*"][0][0] == "+33.3 pts (1:0, p 1) †"
+    os.remove(os.path.join(rerun, "act.jsonl"))
+    write_results(rerun, "", "act", [True, False, True], checkpoint="ccc")
+    t = tally(str(tmp_path))
+    table = report.pairs_table(t, str(tmp_path))
+    assert dict(table.rows)["UniVTAC-ACT* (touch-blind) vs UniVTAC-ACT*"][0][0] == "+0.0 pts (1:1, p 1)"
+    assert "†" not in table.caption and "B rerun from A's file" in table.caption
+    assert t.counts["lift_can", "act"] == (1, 3)                  # the table's own cell stays B's records
+    os.remove(os.path.join(rerun, "act.jsonl"))
+    write_results(rerun, "", "act", [True, False, True], checkpoint="ccc", seed_offset=2000)
+    with pytest.raises(ValueError, match="reset seed"):
+        tally(str(tmp_path))
+
+
 def test_every_committed_table_rebuilds_identically_from_its_records(monkeypatch):
     """reports/: each folder's tables and figures equal a rebuild from its JSONL records, byte for byte (the
     footers name the folder as the README's commands do, relative to the repository root)."""

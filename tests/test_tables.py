@@ -373,3 +373,14 @@ def test_an_early_stop_outcome_is_a_failure_not_a_placement(tmp_path):
     assert read_results(path)[51]["outcome"] == {"early_stop": True}
     t = report.tally(str(tmp_path), ["insert_tube"])
     assert t.counts["insert_tube", "act"] == (0, 2) and not t.placements
+
+
+def test_pair_records_pairs_one_condition_across_two_folders(tmp_path):
+    """tools.pair_records: two recipes' files of one task, paired over shared episodes; other seeds refused."""
+    from tools.pair_records import pair_files
+    a = write_results(tmp_path / "pre", "insert_hole", "act", [True, True, False, False])
+    b = write_results(tmp_path / "scratch", "insert_hole", "act", [True, False, True, True, False], first_episode=50)
+    assert pair_files(a, b) == ((2, 4), (3, 5), report.Paired(4, 1, 2))
+    c = write_results(tmp_path / "other", "insert_hole", "act", [True], seed_offset=7)
+    with pytest.raises(ValueError, match="reset seed"):
+        pair_files(a, c)

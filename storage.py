@@ -18,6 +18,7 @@ project: every other module may import it. The runs' layout and checkpoint files
 from __future__ import annotations
 
 import hashlib
+import io
 import json
 import os
 import tempfile
@@ -261,9 +262,15 @@ def demos_digest(manifest: dict, episodes) -> str:
     return hashlib.sha256(json.dumps(rows).encode()).hexdigest()
 
 
-def save_checkpoint(obj: dict, path: str) -> None:
-    """torch.save, atomically (a checkpoint: train.py's meta and state dicts)."""
-    atomic_write(path, lambda tmp: torch.save(obj, tmp))
+def save_checkpoint(obj, path: str) -> None:
+    """torch.save, atomically and to the same bytes for the same tensors (a checkpoint, pretrained weights).
+
+    torch.save names the archive inside the file after the file it writes, here a random temporary name, so
+    two saves of the same weights would differ (and so would the digests rollout records name): the object
+    is serialised in memory, under a fixed archive name, then written."""
+    buffer = io.BytesIO()
+    torch.save(obj, buffer)
+    atomic_write_bytes(path, buffer.getvalue())
 
 
 def load_checkpoint(path: str, arm: str | None = None, task: str | None = None, preset: str | None = None) -> dict:

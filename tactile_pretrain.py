@@ -29,7 +29,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import io
 import json
 import math
 import multiprocessing as mp
@@ -561,14 +560,6 @@ def evaluate(model: ContactModel, data: dict[str, np.ndarray], tactile_cfg: tact
     return fig
 
 
-def save_torch(obj, path: str) -> None:
-    """torch.save, atomically and to the same bytes for the same tensors: torch names the archive inside the
-    file after the file, so it is serialised in memory (archive name fixed) and then written."""
-    buffer = io.BytesIO()
-    torch.save(obj, buffer)
-    storage.atomic_write_bytes(path, buffer.getvalue())
-
-
 def split_shards(manifest: dict, cfg: PretrainConfig) -> tuple[list[int], list[int]]:
     """(training shards, held-out shards): the last `held_out` share of the shards is held out."""
     ks = sorted(int(k) for k in manifest["shards"])
@@ -635,8 +626,8 @@ def pretrain(data_dir: str, out: str, cfg: PretrainConfig = PretrainConfig(), re
         if done % cfg.ckpt_every == 0 or done % per_epoch == 0 or done == total:
             state = {"model": model.state_dict(), "optimizer": optimizer.state_dict(), "step": done,
                      "history": history, "config": dataclasses.asdict(cfg), "data": manifest["shards"]}
-            save_torch(state, resume_path)
-    save_torch(model.backbone.state_dict(), out)
+            storage.save_checkpoint(state, resume_path)
+    storage.save_checkpoint(model.backbone.state_dict(), out)
     result = {"weights": out, "sha256": storage.file_sha256(out), "config": dataclasses.asdict(cfg),
               "data": {"folder": data_dir, "header": header, "train_shards": len(train_k),
                        "held_out_shards": len(held_k), "train_images": n,

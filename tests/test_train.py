@@ -181,6 +181,17 @@ def uninterrupted_and_resumed(arm: str, preset, data: str, root, monkeypatch, ol
     return full, train.train(arm, TASK, preset, data, str(root / "cut"), resume=True, **quiet)
 
 
+def test_a_checkpoint_saved_twice_has_the_same_bytes(trained, tmp_path):
+    """Records name a checkpoint by its file's sha256: the same weights must give the same file, whatever the
+    temporary name torch.save wrote through."""
+    ckpt = torch.load(trained[2], weights_only=False)
+    for name in ("a.pt", "b.pt"):
+        storage.save_checkpoint(ckpt, str(tmp_path / name))
+    assert storage.file_sha256(str(tmp_path / "a.pt")) == storage.file_sha256(str(tmp_path / "b.pt"))
+    again = torch.load(tmp_path / "b.pt", weights_only=False)["model"]
+    assert all(torch.equal(again[k], v) for k, v in ckpt["model"].items())
+
+
 def test_resume_after_interruption_matches_an_uninterrupted_run(trained, tmp_path, monkeypatch):
     data, runs, base = trained
     for sub in ("full", "cut"):
